@@ -4,6 +4,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::frame::Frame;
 use crate::point::{Direction, Point};
+use crate::pose::Pose;
 
 /// Most faces a [`ConvexZone`] may have.
 pub const MAX_ZONE_FACES: usize = 16;
@@ -104,6 +105,20 @@ impl<F: Frame> ConvexZone<F> {
     #[must_use]
     pub fn contains_with_margin(&self, p: &Point<F>, margin: f64) -> bool {
         self.signed_depth(p) <= -margin
+    }
+
+    /// The same region expressed in frame `G`, through the pose `T^G_F`.
+    #[must_use]
+    pub fn transformed<G: Frame>(&self, g_from_f: &Pose<G, F>) -> ConvexZone<G> {
+        let r = g_from_f.rotation();
+        let t = g_from_f.translation();
+        let mut faces = heapless::Vec::new();
+        for f in &self.faces {
+            let n = r * nalgebra::Vector3::from(f.normal);
+            let face = HalfSpace { normal: [n.x, n.y, n.z], offset: f.offset + n.dot(&t), _frame: core::marker::PhantomData };
+            let _ = faces.push(face);
+        }
+        ConvexZone { faces }
     }
 
     /// An axis-aligned box `[min, max]` as a zone (tests and defaults).
