@@ -64,6 +64,8 @@ pub struct AcquisitionConfig {
     pub settle_speed_rad_s: f64,
     /// Joint-space gain for moves between configurations (1/s).
     pub joint_gain: f64,
+    /// Tracker frames averaged at each configuration before imaging.
+    pub measure_samples: u8,
     /// The device marker pose (in `SF`) at configuration j must repeat across views within this
     /// translation (mm)…
     pub repeat_tolerance_mm: f64,
@@ -86,8 +88,9 @@ impl Default for AcquisitionConfig {
         Self {
             views: 3,
             configs,
-            reach_tolerance_rad: 0.002,
-            settle_speed_rad_s: 0.005,
+            reach_tolerance_rad: 0.0001,
+            settle_speed_rad_s: 0.001,
+            measure_samples: 12,
             joint_gain: 2.0,
             repeat_tolerance_mm: 0.5,
             repeat_tolerance_rad: 0.5 * DEG,
@@ -207,6 +210,9 @@ pub struct GuardThresholds {
     pub tissue_speed_mm_s: f64,
     /// H4: tip speed limit within `final_zone_mm` of the target (mm/s).
     pub final_speed_mm_s: f64,
+    /// H4: the motion law commands at most this fraction of each tip speed limit, leaving room
+    /// for the difference between the robot's true and modelled kinematics.
+    pub model_speed_margin: f64,
     /// H4: length of the final zone before the target (mm).
     pub final_zone_mm: f64,
     /// H4: tip speed limit in free space (mm/s).
@@ -246,6 +252,7 @@ impl Default for GuardThresholds {
             overshoot_stop_mm: 0.5,
             tissue_speed_mm_s: 2.0,
             final_speed_mm_s: 1.0,
+            model_speed_margin: 0.9,
             final_zone_mm: 5.0,
             free_speed_mm_s: 50.0,
             tracker_max_age_ns: 50 * MS,

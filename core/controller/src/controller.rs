@@ -120,6 +120,7 @@ pub struct Controller {
     permit: Option<VerifiedRegistration>,
     geometry: Option<(u8, TargetGeometry)>,
     next_target: u8,
+    measure_sum: ([f64; 3], [f64; 4]),
     timers: [Option<u64>; Timer::ALL.len()],
     commands: Deque<Command, COMMAND_CAPACITY>,
     traces: Deque<Trace, TRACE_CAPACITY>,
@@ -162,6 +163,7 @@ impl Controller {
             permit: None,
             geometry: None,
             next_target: 0,
+            measure_sum: ([0.0; 3], [0.0; 4]),
             timers: [None; Timer::ALL.len()],
             commands: Deque::new(),
             traces: Deque::new(),
@@ -617,7 +619,7 @@ impl Controller {
         let expected = match step {
             AcquireStep::SpineImage { request_id } => Some((request_id, ImageKind::Spine)),
             AcquireStep::DeviceImage { config, request_id } => Some((request_id, ImageKind::Device { config })),
-            AcquireStep::AwaitView | AcquireStep::MoveToConfig { .. } => None,
+            AcquireStep::AwaitView | AcquireStep::MoveToConfig { .. } | AcquireStep::Measure { .. } => None,
         };
         match expected {
             Some((rid, kind)) if rid == img.request_id && kind == img.kind && view == img.view => {}
@@ -634,7 +636,7 @@ impl Controller {
         let next_config = match step {
             AcquireStep::SpineImage { .. } => Some(0u8),
             AcquireStep::DeviceImage { config, .. } => Some(config + 1),
-            AcquireStep::AwaitView | AcquireStep::MoveToConfig { .. } => None,
+            AcquireStep::AwaitView | AcquireStep::MoveToConfig { .. } | AcquireStep::Measure { .. } => None,
         };
         let Some(next) = next_config else { return };
         if usize::from(next) < self.config.acquisition.configs.len() {
@@ -657,9 +659,37 @@ impl Controller {
     /// Called when the robot has settled at taught configuration `config` of `view`.
     fn at_config(&mut self, view: u8, config: u8) {
         self.stop(StopCause::Arrived);
-        let Some(fix) = self.tracker else { return };
-        let (Some(marker), Some(patient)) = (fix.marker, fix.patient) else { return };
-        let in_sf = patient.inverse() * marker;
+        self.measure_sum = ([0.0; 3], [0.0; 4]);
+        self.transition(Phase::Acquire { view, step: AcquireStep::Measure { config, samples: 0 } }, Cause::Completed);
+    }
+
+    /// One tracker frame while measuring at a configuration: accumulate the marker pose in `SF`
+    /// and, after `measure_samples` frames, check repeatability and request the image.
+    fn measure_frame(&mut self, view: u8, config: u8, samples: u8, in_sf: Pose<PatientRef, DeviceMarker>) {
+        let t = in_sf.translation();
+        let mut q = in_sf.rotation().into_inner().coords;
+        let (ref mut st, ref mut sq) = self.measure_sum;
+        // Quaternion averaging by summing in one hemisphere (valid for small spreads).
+        let dot = q[0] * sq[0] + q[1] * sq[1] + q[2] * sq[2] + q[3] * sq[3];
+        if dot < 0.0 {
+            q = -q;
+        }
+        for i in 0..3 {
+            st[i] += t[i];
+        }
+        for i in 0..4 {
+            sq[i] += q[i];
+        }
+        let samples = samples + 1;
+        if samples < self.config.acquisition.measure_samples.max(1) {
+            self.phase = Phase::Acquire { view, step: AcquireStep::Measure { config, samples } };
+            return;
+        }
+        let n = f64::from(samples);
+        let (st, sq) = self.measure_sum;
+        let mean_q = nalgebra::Quaternion::new(sq[3], sq[0], sq[1], sq[2]);
+        let in_sf: Pose<PatientRef, DeviceMarker> =
+            Pose::from_parts(Vector3::new(st[0] / n, st[1] / n, st[2] / n), UnitQuaternion::new_normalize(mean_q));
         let j = usize::from(config);
         if view == 0 {
             if self.marker_in_sf.len() == j {
@@ -845,7 +875,9 @@ impl Controller {
                             let request_id = self.request_image(view, ImageKind::Spine);
                             Phase::Acquire { view, step: AcquireStep::SpineImage { request_id } }
                         }
-                        AcquireStep::DeviceImage { config, .. } | AcquireStep::MoveToConfig { config } => {
+                        AcquireStep::DeviceImage { config, .. }
+                        | AcquireStep::MoveToConfig { config }
+                        | AcquireStep::Measure { config, .. } => {
                             Phase::Acquire { view, step: AcquireStep::MoveToConfig { config } }
                         }
                         AcquireStep::AwaitView => Phase::Acquire { view, step },
@@ -981,6 +1013,12 @@ impl Controller {
                 });
             }
             _ => self.tip_filter = None,
+        }
+
+        if let (Phase::Acquire { view, step: AcquireStep::Measure { config, samples } }, Some(m), Some(p)) =
+            (self.phase, marker, patient)
+        {
+            self.measure_frame(view, config, samples, p.inverse() * m);
         }
 
         // H6: patient motion since the acquisition began.
@@ -1371,6 +1409,7 @@ impl Controller {
         dt: f64,
     ) -> Option<[f64; 6]> {
         let m = &self.config.motion;
+        let speed_limit = speed_limit * self.config.guards.model_speed_margin.clamp(0.0, 1.0);
         let mut v = v_ff + (goal - est.position) * m.position_gain;
         let speed = v.norm();
         if speed > speed_limit {

@@ -19,6 +19,13 @@ pub enum AcquireStep {
         /// Configuration index.
         config: u8,
     },
+    /// Settled at `config`: averaging `samples` tracker frames of the device marker.
+    Measure {
+        /// Configuration index.
+        config: u8,
+        /// Frames averaged so far.
+        samples: u8,
+    },
     /// The device image at `config` was requested.
     DeviceImage {
         /// Configuration index.
