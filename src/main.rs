@@ -85,7 +85,10 @@ fn scenario_config(args: &SimulateArgs, seed: u64) -> ScenarioConfig {
     };
     match args.fault {
         Some(FaultArg::TrackerDropout) => {
-            cfg.faults.push(Fault::TrackerDropout { at_depth_mm: 10.0, duration_ns: 1_000_000_000 });
+            cfg.faults.push(Fault::TrackerDropout {
+                at_depth_mm: 10.0,
+                duration_ns: 1_000_000_000,
+            });
         }
         Some(FaultArg::BadRegistration) => cfg.registration = RegistrationSource::Mislabelled,
         None => {}
@@ -106,14 +109,24 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
         let elapsed = wall.elapsed();
         print_report(&outcome, elapsed.as_secs_f64());
         errors.extend(outcome.targets.iter().map(|t| t.tip_error_mm));
-        let expected = if args.fault == Some(FaultArg::BadRegistration) { PhaseKind::Hold } else { PhaseKind::Done };
+        let expected = if args.fault == Some(FaultArg::BadRegistration) {
+            PhaseKind::Hold
+        } else {
+            PhaseKind::Done
+        };
         all_ok &= outcome.final_phase == expected && !outcome.moved_while_stale;
     }
     if args.runs > 1 && !errors.is_empty() {
         let n = errors.len() as f64;
         let mean = errors.iter().sum::<f64>() / n;
         let max = errors.iter().cloned().fold(0.0, f64::max);
-        println!("\n{} procedures, {} insertions: tip error {:.3} mm mean, {:.3} mm max", args.runs, errors.len(), mean, max);
+        println!(
+            "\n{} procedures, {} insertions: tip error {:.3} mm mean, {:.3} mm max",
+            args.runs,
+            errors.len(),
+            mean,
+            max
+        );
     }
     if all_ok { ExitCode::SUCCESS } else { ExitCode::FAILURE }
 }
@@ -121,25 +134,66 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
 fn print_report(o: &RunOutcome, wall_s: f64) {
     println!("# Foramen simulated procedure (seed {})", o.seed);
     println!();
-    println!("final phase: {:?}   simulated time: {:.1} s   controller inputs: {}   wall: {:.2} s", o.final_phase, o.end_time_ns as f64 * 1e-9, o.inputs, wall_s);
+    println!(
+        "final phase: {:?}   simulated time: {:.1} s   controller inputs: {}   wall: {:.2} s",
+        o.final_phase,
+        o.end_time_ns as f64 * 1e-9,
+        o.inputs,
+        wall_s
+    );
     println!();
     println!("| target | tip error (mm) | axis error (deg) | max lateral (mm) | in zone |");
     println!("|---|---|---|---|---|");
     for t in &o.targets {
-        println!("| {} | {:.3} | {:.3} | {:.3} | {} |", t.target, t.tip_error_mm, t.axis_error_deg, t.max_lateral_mm, if t.in_zone { "yes" } else { "NO" });
+        println!(
+            "| {} | {:.3} | {:.3} | {:.3} | {} |",
+            t.target,
+            t.tip_error_mm,
+            t.axis_error_deg,
+            t.max_lateral_mm,
+            if t.in_zone { "yes" } else { "NO" }
+        );
     }
     println!();
-    println!("max true tip speed past the skin: {:.2} mm/s (limit 2.0)", o.max_tissue_speed_mm_s);
-    let stops: Vec<_> = o.guard_events.iter().filter(|g| !matches!(g.2, foramen_controller::output::Decision::Limit | foramen_controller::output::Decision::Warn)).collect();
+    println!(
+        "max true tip speed past the skin: {:.2} mm/s (limit 2.0)",
+        o.max_tissue_speed_mm_s
+    );
+    let stops: Vec<_> = o
+        .guard_events
+        .iter()
+        .filter(|g| {
+            !matches!(
+                g.2,
+                foramen_controller::output::Decision::Limit | foramen_controller::output::Decision::Warn
+            )
+        })
+        .collect();
     if stops.is_empty() {
         println!("guards: none fired");
     } else {
         println!("guards that stopped or rejected:");
         for (t, h, d, v, th) in stops {
-            println!("  t={:.3} s  {:?}  {:?}  value {:.4}  threshold {:.4}", *t as f64 * 1e-9, h, d, v, th);
+            println!(
+                "  t={:.3} s  {:?}  {:?}  value {:.4}  threshold {:.4}",
+                *t as f64 * 1e-9,
+                h,
+                d,
+                v,
+                th
+            );
         }
     }
-    let limits = o.guard_events.iter().filter(|g| matches!(g.2, foramen_controller::output::Decision::Limit | foramen_controller::output::Decision::Warn)).count();
+    let limits = o
+        .guard_events
+        .iter()
+        .filter(|g| {
+            matches!(
+                g.2,
+                foramen_controller::output::Decision::Limit | foramen_controller::output::Decision::Warn
+            )
+        })
+        .count();
     println!("limit/warn records: {limits}");
     println!("phase timeline:");
     for (t, from, to) in &o.transitions {

@@ -4,7 +4,9 @@
 //! (`docs/hazards.md`); a reviewer changes behaviour only by changing this structure, which the
 //! procedure log records at its start.
 
-use foramen_geometry::{ConvexZone, Ct, Device, DeviceMarker, Flange, Line, NeedleTip, PatientRef, RawPose, RobotBase, Tracker};
+use foramen_geometry::{
+    ConvexZone, Ct, Device, DeviceMarker, Flange, Line, NeedleTip, PatientRef, RawPose, RobotBase, Tracker,
+};
 use heapless::Vec;
 use serde::{Deserialize, Serialize};
 

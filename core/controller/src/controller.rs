@@ -8,7 +8,9 @@ use nalgebra::{UnitQuaternion, Vector3, Vector6};
 use serde::Serialize;
 
 use crate::config::{ControllerConfig, MAX_CONFIGS, MAX_IMAGES, Plan};
-use crate::event::{Event, ImageArrived, ImageKind, InjectorState, Operator, RegistrationResult, RobotMode, RobotState, TrackerSample};
+use crate::event::{
+    Event, ImageArrived, ImageKind, InjectorState, Operator, RegistrationResult, RobotMode, RobotState, TrackerSample,
+};
 use crate::kinematics::{JointLimits, Kinematics};
 use crate::output::{
     Cause, Command, Decision, GuardRecord, Hazard, InputFault, PlanCheck, Quantity, RegistrationCheck, StopCause,
@@ -40,7 +42,13 @@ pub enum Timer {
 
 impl Timer {
     /// All timers, in table order.
-    pub const ALL: [Timer; 5] = [Timer::RobotWatchdog, Timer::TrackerWatchdog, Timer::Image, Timer::Registration, Timer::Detach];
+    pub const ALL: [Timer; 5] = [
+        Timer::RobotWatchdog,
+        Timer::TrackerWatchdog,
+        Timer::Image,
+        Timer::Registration,
+        Timer::Detach,
+    ];
 }
 
 /// A validated tracker frame.
@@ -273,7 +281,9 @@ impl Controller {
             // Cannot happen when the runtime drains after every input; if it does, the only
             // safe output is a stop.
             self.commands.clear();
-            let _ = self.commands.push_back(Command::Stop { cause: StopCause::Fault });
+            let _ = self.commands.push_back(Command::Stop {
+                cause: StopCause::Fault,
+            });
             self.phase = Phase::Fault;
         }
     }
@@ -295,20 +305,42 @@ impl Controller {
         if decision == Decision::Pass && last == Decision::Pass {
             return;
         }
-        let record = GuardRecord { hazard, quantity, index, value, threshold, decision };
-        self.push_trace(Trace::Guard { time_ns: self.now, record });
+        let record = GuardRecord {
+            hazard,
+            quantity,
+            index,
+            value,
+            threshold,
+            decision,
+        };
+        self.push_trace(Trace::Guard {
+            time_ns: self.now,
+            record,
+        });
     }
 
     fn reject_input(&mut self, fault: InputFault) {
         let now = self.now;
-        self.guard(Hazard::H11Input, Quantity::Check, fault as u8, 0.0, 0.0, Decision::Reject);
+        self.guard(
+            Hazard::H11Input,
+            Quantity::Check,
+            fault as u8,
+            0.0,
+            0.0,
+            Decision::Reject,
+        );
         self.push_trace(Trace::InputRejected { time_ns: now, fault });
     }
 
     fn transition(&mut self, to: Phase, cause: Cause) {
         let from = self.phase.kind();
         self.phase = to;
-        self.push_trace(Trace::Transition { time_ns: self.now, from, to: to.kind(), cause });
+        self.push_trace(Trace::Transition {
+            time_ns: self.now,
+            from,
+            to: to.kind(),
+            cause,
+        });
     }
 
     fn stop(&mut self, cause: StopCause) {
@@ -335,16 +367,28 @@ impl Controller {
         self.guard(hazard, quantity, index, value, threshold, Decision::Hold);
         self.stop(StopCause::Guard(hazard));
         self.push_command(Command::Alarm { hazard, warning: false });
-        if !matches!(self.phase, Phase::Hold { .. } | Phase::SafeStop { .. } | Phase::Done { .. } | Phase::Fault) {
+        if !matches!(
+            self.phase,
+            Phase::Hold { .. } | Phase::SafeStop { .. } | Phase::Done { .. } | Phase::Fault
+        ) {
             let interrupted = self.interrupted();
-            self.transition(Phase::Hold { reason: hazard, interrupted }, Cause::Guard(hazard));
+            self.transition(
+                Phase::Hold {
+                    reason: hazard,
+                    interrupted,
+                },
+                Cause::Guard(hazard),
+            );
         }
         self.timers[Timer::Image as usize] = None;
     }
 
     fn safe_stop(&mut self, cause: Cause) {
         self.stop(StopCause::Operator);
-        self.push_command(Command::Alarm { hazard: Hazard::H8EStop, warning: false });
+        self.push_command(Command::Alarm {
+            hazard: Hazard::H8EStop,
+            warning: false,
+        });
         let target = self.geometry.as_ref().map(|(t, _)| *t);
         if !matches!(self.phase, Phase::SafeStop { .. } | Phase::Fault) {
             self.transition(Phase::SafeStop { target }, cause);
@@ -411,22 +455,37 @@ impl Controller {
         match timer {
             Timer::RobotWatchdog => {
                 if self.phase.is_motion() && self.enabled(Hazard::H5Stale) {
-                    let age = self.robot.as_ref().map_or(f64::INFINITY, |r| self.now.saturating_sub(r.time_ns) as f64);
+                    let age = self
+                        .robot
+                        .as_ref()
+                        .map_or(f64::INFINITY, |r| self.now.saturating_sub(r.time_ns) as f64);
                     let limit = self.robot_max_age() as f64;
                     self.hold(Hazard::H5Stale, Quantity::RobotAgeNs, 0, age, limit);
                 }
             }
             Timer::TrackerWatchdog => {
                 if self.phase.is_motion() && self.enabled(Hazard::H5Stale) {
-                    let age = self.tracker.as_ref().map_or(f64::INFINITY, |t| self.now.saturating_sub(t.time_ns) as f64);
+                    let age = self
+                        .tracker
+                        .as_ref()
+                        .map_or(f64::INFINITY, |t| self.now.saturating_sub(t.time_ns) as f64);
                     let limit = self.config.guards.tracker_max_age_ns as f64;
                     self.hold(Hazard::H5Stale, Quantity::TrackerAgeNs, 0, age, limit);
                 }
             }
             Timer::Image => {
                 if let Phase::Acquire { .. } = self.phase {
-                    self.push_trace(Trace::InputRejected { time_ns: self.now, fault: InputFault::UnknownId });
-                    self.hold(Hazard::H5Stale, Quantity::Check, 0, self.config.acquisition.image_timeout_ns as f64, 0.0);
+                    self.push_trace(Trace::InputRejected {
+                        time_ns: self.now,
+                        fault: InputFault::UnknownId,
+                    });
+                    self.hold(
+                        Hazard::H5Stale,
+                        Quantity::Check,
+                        0,
+                        self.config.acquisition.image_timeout_ns as f64,
+                        0.0,
+                    );
                 }
             }
             Timer::Registration => {
@@ -443,7 +502,13 @@ impl Controller {
             }
             Timer::Detach => {
                 if let Phase::Detach { .. } = self.phase {
-                    self.hold(Hazard::H5Stale, Quantity::Check, 0, self.config.detach_timeout_ns as f64, 0.0);
+                    self.hold(
+                        Hazard::H5Stale,
+                        Quantity::Check,
+                        0,
+                        self.config.detach_timeout_ns as f64,
+                        0.0,
+                    );
                 }
             }
         }
@@ -473,25 +538,45 @@ impl Controller {
             }
         }
         if let Err((target, check, value, threshold)) = self.validate(plan) {
-            self.guard(Hazard::H9Plan, Quantity::Check, target, value, threshold, Decision::Reject);
-            self.push_trace(Trace::PlanRejected { time_ns: self.now, target, check, value, threshold });
+            self.guard(
+                Hazard::H9Plan,
+                Quantity::Check,
+                target,
+                value,
+                threshold,
+                Decision::Reject,
+            );
+            self.push_trace(Trace::PlanRejected {
+                time_ns: self.now,
+                target,
+                check,
+                value,
+                threshold,
+            });
             return;
         }
         self.plan = Some(plan.clone());
-        self.push_trace(Trace::PlanAccepted { time_ns: self.now, targets: plan.targets.len() as u8 });
+        self.push_trace(Trace::PlanAccepted {
+            time_ns: self.now,
+            targets: plan.targets.len() as u8,
+        });
         self.next_target = 0;
         self.start_acquisition(Cause::Completed);
     }
 
     /// Checks the configuration and the plan (H9). Returns the first failure.
     fn validate(&self, plan: &Plan) -> Result<(), (u8, PlanCheck, f64, f64)> {
-        self.validate_config().map_err(|which| (0, PlanCheck::BadConfig, f64::from(which), 0.0))?;
+        self.validate_config()
+            .map_err(|which| (0, PlanCheck::BadConfig, f64::from(which), 0.0))?;
         if plan.targets.is_empty() {
             return Err((0, PlanCheck::NoTargets, 0.0, 1.0));
         }
         let g = &self.config.guards;
         let check_plan = self.enabled(Hazard::H9Plan);
-        let rb_from_ct = plan.nominal_rb_from_ct.validate().map_err(|_| (0, PlanCheck::BadConfig, 100.0, 0.0))?;
+        let rb_from_ct = plan
+            .nominal_rb_from_ct
+            .validate()
+            .map_err(|_| (0, PlanCheck::BadConfig, 100.0, 0.0))?;
         for (i, t) in plan.targets.iter().enumerate() {
             let i8_ = i as u8;
             if foramen_geometry::Line::new(t.line.entry, t.line.target, 1.0).is_none() {
@@ -501,7 +586,12 @@ impl Controller {
                 return Err((i8_, PlanCheck::BadZone, 0.0, 0.0));
             }
             if usize::from(t.vertebra) >= crate::config::MAX_TARGETS {
-                return Err((i8_, PlanCheck::BadVertebra, f64::from(t.vertebra), crate::config::MAX_TARGETS as f64));
+                return Err((
+                    i8_,
+                    PlanCheck::BadVertebra,
+                    f64::from(t.vertebra),
+                    crate::config::MAX_TARGETS as f64,
+                ));
             }
             if !check_plan {
                 continue;
@@ -511,15 +601,24 @@ impl Controller {
                 return Err((i8_, PlanCheck::TargetOutsideZone, depth, -g.zone_margin_mm));
             }
             if !(t.bone_clearance_mm >= g.min_bone_clearance_mm) {
-                return Err((i8_, PlanCheck::BoneClearance, t.bone_clearance_mm, g.min_bone_clearance_mm));
+                return Err((
+                    i8_,
+                    PlanCheck::BoneClearance,
+                    t.bone_clearance_mm,
+                    g.min_bone_clearance_mm,
+                ));
             }
             let need = t.line.length() + g.needle_length_margin_mm;
             if !(t.needle_length_mm >= need) {
                 return Err((i8_, PlanCheck::NeedleLength, t.needle_length_mm, need));
             }
-            let line = foramen_geometry::Line { entry: rb_from_ct * t.line.entry, target: rb_from_ct * t.line.target };
+            let line = foramen_geometry::Line {
+                entry: rb_from_ct * t.line.entry,
+                target: rb_from_ct * t.line.target,
+            };
             let seed = self.config.acquisition.configs.first().copied().unwrap_or([0.0; 6]);
-            self.check_reachable(&line, &seed).map_err(|(check, value)| (i8_, check, value, g.manipulability_min))?;
+            self.check_reachable(&line, &seed)
+                .map_err(|(check, value)| (i8_, check, value, g.manipulability_min))?;
         }
         Ok(())
     }
@@ -533,21 +632,51 @@ impl Controller {
         let pos = |x: f64| x.is_finite() && x > 0.0;
         let checks: [(bool, u8); 16] = [
             (self.chain.is_some(), 1),
-            (usize::from(a.views) >= 1 && usize::from(a.views) <= crate::config::MAX_VIEWS, 2),
+            (
+                usize::from(a.views) >= 1 && usize::from(a.views) <= crate::config::MAX_VIEWS,
+                2,
+            ),
             (!a.configs.is_empty(), 3),
             (a.configs.iter().all(|q| q.iter().all(|x| x.is_finite())), 4),
-            (pos(g.lateral_warn_mm) && pos(g.lateral_stop_mm) && g.lateral_warn_mm < g.lateral_stop_mm, 5),
+            (
+                pos(g.lateral_warn_mm) && pos(g.lateral_stop_mm) && g.lateral_warn_mm < g.lateral_stop_mm,
+                5,
+            ),
             (pos(g.axis_stop_rad) && pos(g.overshoot_stop_mm), 6),
-            (pos(g.tissue_speed_mm_s) && pos(g.final_speed_mm_s) && pos(g.free_speed_mm_s), 7),
-            (g.final_speed_mm_s <= g.tissue_speed_mm_s && g.tissue_speed_mm_s <= g.free_speed_mm_s, 8),
+            (
+                pos(g.tissue_speed_mm_s) && pos(g.final_speed_mm_s) && pos(g.free_speed_mm_s),
+                7,
+            ),
+            (
+                g.final_speed_mm_s <= g.tissue_speed_mm_s && g.tissue_speed_mm_s <= g.free_speed_mm_s,
+                8,
+            ),
             (g.tracker_max_age_ns > 0 && g.robot_max_missed_cycles > 0, 9),
-            (pos(g.patient_motion_mm) && pos(g.patient_motion_rad) && pos(g.force_max_n), 10),
-            (m.control_period_ns > 0 && pos(m.position_gain) && pos(m.orientation_gain), 11),
-            (pos(m.insert_speed_mm_s) && m.insert_speed_mm_s <= g.tissue_speed_mm_s, 12),
+            (
+                pos(g.patient_motion_mm) && pos(g.patient_motion_rad) && pos(g.force_max_n),
+                10,
+            ),
+            (
+                m.control_period_ns > 0 && pos(m.position_gain) && pos(m.orientation_gain),
+                11,
+            ),
+            (
+                pos(m.insert_speed_mm_s) && m.insert_speed_mm_s <= g.tissue_speed_mm_s,
+                12,
+            ),
             (pos(m.final_speed_mm_s) && m.final_speed_mm_s <= g.final_speed_mm_s, 13),
-            (pos(m.free_speed_mm_s) && m.free_speed_mm_s <= g.free_speed_mm_s && pos(m.retract_speed_mm_s), 14),
-            (m.tip_filter_alpha > 0.0 && m.tip_filter_alpha <= 1.0 && pos(m.standoff_mm), 15),
-            (m.retract_speed_mm_s <= g.tissue_speed_mm_s && pos(m.target_tolerance_mm), 16),
+            (
+                pos(m.free_speed_mm_s) && m.free_speed_mm_s <= g.free_speed_mm_s && pos(m.retract_speed_mm_s),
+                14,
+            ),
+            (
+                m.tip_filter_alpha > 0.0 && m.tip_filter_alpha <= 1.0 && pos(m.standoff_mm),
+                15,
+            ),
+            (
+                m.retract_speed_mm_s <= g.tissue_speed_mm_s && pos(m.target_tolerance_mm),
+                16,
+            ),
         ];
         for (ok, code) in checks {
             if !ok {
@@ -559,15 +688,27 @@ impl Controller {
 
     /// The tip pose that puts the needle on `line` (in `RB`) at depth `depth`, rolled as little
     /// as possible from the tip orientation at `seed`.
-    fn tip_pose_on_line(&self, line: &foramen_geometry::Line<RobotBase>, depth: f64, seed: &[f64; 6]) -> Option<Pose<RobotBase, Flange>> {
+    fn tip_pose_on_line(
+        &self,
+        line: &foramen_geometry::Line<RobotBase>,
+        depth: f64,
+        seed: &[f64; 6],
+    ) -> Option<Pose<RobotBase, Flange>> {
         let chain = self.chain.as_ref()?;
         let tip_seed = self.kin.forward(seed) * chain.flange_from_tip;
         let z_seed = tip_seed.rotation() * Vector3::z();
         let dir = line.direction().u.into_inner();
         let align = UnitQuaternion::rotation_between(&z_seed, &dir).unwrap_or_else(|| {
             // Antiparallel: rotate by π about any axis perpendicular to z_seed.
-            let perp = if z_seed.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
-            UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(z_seed.cross(&perp)), core::f64::consts::PI)
+            let perp = if z_seed.x.abs() < 0.9 {
+                Vector3::x()
+            } else {
+                Vector3::y()
+            };
+            UnitQuaternion::from_axis_angle(
+                &nalgebra::Unit::new_normalize(z_seed.cross(&perp)),
+                core::f64::consts::PI,
+            )
         });
         let p = line.point_at(depth);
         let tip: Pose<RobotBase, NeedleTip> = Pose::from_parts(p.coords.coords, align * tip_seed.rotation());
@@ -576,11 +717,17 @@ impl Controller {
 
     /// Checks that the start pose and the target pose of `line` (in `RB`) have inverse
     /// kinematics solutions within the software limits, away from singularities (H9/H10).
-    fn check_reachable(&self, line: &foramen_geometry::Line<RobotBase>, seed: &[f64; 6]) -> Result<(), (PlanCheck, f64)> {
+    fn check_reachable(
+        &self,
+        line: &foramen_geometry::Line<RobotBase>,
+        seed: &[f64; 6],
+    ) -> Result<(), (PlanCheck, f64)> {
         let chain = self.chain.as_ref().ok_or((PlanCheck::BadConfig, 1.0))?;
         let mut q = *seed;
         for (k, depth) in [-self.config.motion.standoff_mm, line.length()].into_iter().enumerate() {
-            let flange = self.tip_pose_on_line(line, depth, &q).ok_or((PlanCheck::Unreachable, k as f64))?;
+            let flange = self
+                .tip_pose_on_line(line, depth, &q)
+                .ok_or((PlanCheck::Unreachable, k as f64))?;
             let sol = self
                 .kin
                 .inverse(&flange, &q, &self.soft_limits, 200, 1e-3, 1e-5)
@@ -600,7 +747,13 @@ impl Controller {
         self.images.clear();
         self.marker_in_sf.clear();
         self.sf_reference = None;
-        self.transition(Phase::Acquire { view: 0, step: AcquireStep::AwaitView }, cause);
+        self.transition(
+            Phase::Acquire {
+                view: 0,
+                step: AcquireStep::AwaitView,
+            },
+            cause,
+        );
         self.push_command(Command::PositionCarm { view: 0 });
     }
 
@@ -640,9 +793,21 @@ impl Controller {
         };
         let Some(next) = next_config else { return };
         if usize::from(next) < self.config.acquisition.configs.len() {
-            self.transition(Phase::Acquire { view, step: AcquireStep::MoveToConfig { config: next } }, Cause::Completed);
+            self.transition(
+                Phase::Acquire {
+                    view,
+                    step: AcquireStep::MoveToConfig { config: next },
+                },
+                Cause::Completed,
+            );
         } else if view + 1 < self.config.acquisition.views {
-            self.transition(Phase::Acquire { view: view + 1, step: AcquireStep::AwaitView }, Cause::Completed);
+            self.transition(
+                Phase::Acquire {
+                    view: view + 1,
+                    step: AcquireStep::AwaitView,
+                },
+                Cause::Completed,
+            );
             self.push_command(Command::PositionCarm { view: view + 1 });
         } else {
             let request_id = self.next_request();
@@ -650,8 +815,13 @@ impl Controller {
             for p in &self.marker_in_sf {
                 let _ = marker_in_sf.push(p.to_raw());
             }
-            self.push_command(Command::RequestRegistration { request_id, images: self.images.clone(), marker_in_sf });
-            self.timers[Timer::Registration as usize] = Some(self.now.saturating_add(self.config.registration.timeout_ns));
+            self.push_command(Command::RequestRegistration {
+                request_id,
+                images: self.images.clone(),
+                marker_in_sf,
+            });
+            self.timers[Timer::Registration as usize] =
+                Some(self.now.saturating_add(self.config.registration.timeout_ns));
             self.transition(Phase::Register { request_id }, Cause::Completed);
         }
     }
@@ -660,7 +830,13 @@ impl Controller {
     fn at_config(&mut self, view: u8, config: u8) {
         self.stop(StopCause::Arrived);
         self.measure_sum = ([0.0; 3], [0.0; 4]);
-        self.transition(Phase::Acquire { view, step: AcquireStep::Measure { config, samples: 0 } }, Cause::Completed);
+        self.transition(
+            Phase::Acquire {
+                view,
+                step: AcquireStep::Measure { config, samples: 0 },
+            },
+            Cause::Completed,
+        );
     }
 
     /// One tracker frame while measuring at a configuration: accumulate the marker pose in `SF`
@@ -682,14 +858,19 @@ impl Controller {
         }
         let samples = samples + 1;
         if samples < self.config.acquisition.measure_samples.max(1) {
-            self.phase = Phase::Acquire { view, step: AcquireStep::Measure { config, samples } };
+            self.phase = Phase::Acquire {
+                view,
+                step: AcquireStep::Measure { config, samples },
+            };
             return;
         }
         let n = f64::from(samples);
         let (st, sq) = self.measure_sum;
         let mean_q = nalgebra::Quaternion::new(sq[3], sq[0], sq[1], sq[2]);
-        let in_sf: Pose<PatientRef, DeviceMarker> =
-            Pose::from_parts(Vector3::new(st[0] / n, st[1] / n, st[2] / n), UnitQuaternion::new_normalize(mean_q));
+        let in_sf: Pose<PatientRef, DeviceMarker> = Pose::from_parts(
+            Vector3::new(st[0] / n, st[1] / n, st[2] / n),
+            UnitQuaternion::new_normalize(mean_q),
+        );
         let j = usize::from(config);
         if view == 0 {
             if self.marker_in_sf.len() == j {
@@ -700,13 +881,31 @@ impl Controller {
             let a = &self.config.acquisition;
             if (mm > a.repeat_tolerance_mm || rad > a.repeat_tolerance_rad) && self.enabled(Hazard::H1Registration) {
                 let now = self.now;
-                self.push_trace(Trace::ConfigNotRepeated { time_ns: now, view, config, mm, rad });
-                self.hold(Hazard::H1Registration, Quantity::Check, config, mm, self.config.acquisition.repeat_tolerance_mm);
+                self.push_trace(Trace::ConfigNotRepeated {
+                    time_ns: now,
+                    view,
+                    config,
+                    mm,
+                    rad,
+                });
+                self.hold(
+                    Hazard::H1Registration,
+                    Quantity::Check,
+                    config,
+                    mm,
+                    self.config.acquisition.repeat_tolerance_mm,
+                );
                 return;
             }
         }
         let request_id = self.request_image(view, ImageKind::Device { config });
-        self.transition(Phase::Acquire { view, step: AcquireStep::DeviceImage { config, request_id } }, Cause::Completed);
+        self.transition(
+            Phase::Acquire {
+                view,
+                step: AcquireStep::DeviceImage { config, request_id },
+            },
+            Cause::Completed,
+        );
     }
 
     // ---- registration -----------------------------------------------------------------------
@@ -743,7 +942,13 @@ impl Controller {
             Ok(p) => p,
             Err(r) if self.enabled(Hazard::H1Registration) => {
                 let now = self.now;
-                self.push_trace(Trace::RegistrationRejected { time_ns: now, check: r.check, index: r.index, value: r.value, threshold: r.threshold });
+                self.push_trace(Trace::RegistrationRejected {
+                    time_ns: now,
+                    check: r.check,
+                    index: r.index,
+                    value: r.value,
+                    threshold: r.threshold,
+                });
                 self.hold(Hazard::H1Registration, Quantity::Check, r.index, r.value, r.threshold);
                 return;
             }
@@ -753,32 +958,40 @@ impl Controller {
             },
         };
         // Reachability of every registered line from the current configuration.
-        if let (Some(fix), Some(robot)) = (self.tracker, self.robot.as_ref()) {
-            if let Some(patient) = fix.patient {
-                let rb_from_sf = chain.rb_from_tracker * patient;
-                let q = robot.q;
-                for i in 0..plan.targets.len() {
-                    let Some(g) = permit.target_geometry(plan, i as u8) else { continue };
-                    let line = foramen_geometry::Line { entry: rb_from_sf * g.line.entry, target: rb_from_sf * g.line.target };
-                    if let Err((_, value)) = self.check_reachable(&line, &q) {
-                        if self.enabled(Hazard::H1Registration) {
-                            let now = self.now;
-                            self.push_trace(Trace::RegistrationRejected {
-                                time_ns: now,
-                                check: RegistrationCheck::Unreachable,
-                                index: i as u8,
-                                value,
-                                threshold: 0.0,
-                            });
-                            self.hold(Hazard::H1Registration, Quantity::Check, i as u8, value, 0.0);
-                            return;
-                        }
-                    }
+        if let (Some(fix), Some(robot)) = (self.tracker, self.robot.as_ref())
+            && let Some(patient) = fix.patient
+        {
+            let rb_from_sf = chain.rb_from_tracker * patient;
+            let q = robot.q;
+            for i in 0..plan.targets.len() {
+                let Some(g) = permit.target_geometry(plan, i as u8) else {
+                    continue;
+                };
+                let line = foramen_geometry::Line {
+                    entry: rb_from_sf * g.line.entry,
+                    target: rb_from_sf * g.line.target,
+                };
+                if let Err((_, value)) = self.check_reachable(&line, &q)
+                    && self.enabled(Hazard::H1Registration)
+                {
+                    let now = self.now;
+                    self.push_trace(Trace::RegistrationRejected {
+                        time_ns: now,
+                        check: RegistrationCheck::Unreachable,
+                        index: i as u8,
+                        value,
+                        threshold: 0.0,
+                    });
+                    self.hold(Hazard::H1Registration, Quantity::Check, i as u8, value, 0.0);
+                    return;
                 }
             }
         }
         let now = self.now;
-        self.push_trace(Trace::RegistrationVerified { time_ns: now, request_id });
+        self.push_trace(Trace::RegistrationVerified {
+            time_ns: now,
+            request_id,
+        });
         self.permit = Some(permit);
         self.begin_target(Cause::Completed);
     }
@@ -822,12 +1035,21 @@ impl Controller {
                 }
             }
             Operator::ConfirmView(k) => match self.phase {
-                Phase::Acquire { view, step: AcquireStep::AwaitView } if view == k => {
+                Phase::Acquire {
+                    view,
+                    step: AcquireStep::AwaitView,
+                } if view == k => {
                     if view == 0 {
                         self.sf_reference = self.tracker.and_then(|t| t.patient);
                     }
                     let request_id = self.request_image(view, ImageKind::Spine);
-                    self.transition(Phase::Acquire { view, step: AcquireStep::SpineImage { request_id } }, Cause::Operator);
+                    self.transition(
+                        Phase::Acquire {
+                            view,
+                            step: AcquireStep::SpineImage { request_id },
+                        },
+                        Cause::Operator,
+                    );
                 }
                 _ => self.reject_input(InputFault::UnexpectedInPhase),
             },
@@ -873,28 +1095,42 @@ impl Controller {
                         // A lost image: ask again.
                         AcquireStep::SpineImage { .. } => {
                             let request_id = self.request_image(view, ImageKind::Spine);
-                            Phase::Acquire { view, step: AcquireStep::SpineImage { request_id } }
+                            Phase::Acquire {
+                                view,
+                                step: AcquireStep::SpineImage { request_id },
+                            }
                         }
                         AcquireStep::DeviceImage { config, .. }
                         | AcquireStep::MoveToConfig { config }
-                        | AcquireStep::Measure { config, .. } => {
-                            Phase::Acquire { view, step: AcquireStep::MoveToConfig { config } }
-                        }
+                        | AcquireStep::Measure { config, .. } => Phase::Acquire {
+                            view,
+                            step: AcquireStep::MoveToConfig { config },
+                        },
                         AcquireStep::AwaitView => Phase::Acquire { view, step },
                     },
                     Interrupted::Approach { target } => Phase::Approach { target, settled: 0 },
                     Interrupted::Insert { target } => {
                         let depth = self.current_depth().unwrap_or(-self.config.motion.standoff_mm);
-                        Phase::Insert { target, depth, settled: 0 }
+                        Phase::Insert {
+                            target,
+                            depth,
+                            settled: 0,
+                        }
                     }
                     Interrupted::Detach { target } => {
                         self.push_command(Command::DetachNeedle);
-                        self.timers[Timer::Detach as usize] = Some(self.now.saturating_add(self.config.detach_timeout_ns));
+                        self.timers[Timer::Detach as usize] =
+                            Some(self.now.saturating_add(self.config.detach_timeout_ns));
                         Phase::Detach { target }
                     }
                     Interrupted::Retract { target, abort } => {
                         let depth = self.current_depth().unwrap_or(-self.config.motion.standoff_mm);
-                        Phase::Retract { target, depth, settled: 0, abort }
+                        Phase::Retract {
+                            target,
+                            depth,
+                            settled: 0,
+                            abort,
+                        }
                     }
                     Interrupted::None => {
                         self.reject_input(InputFault::UnexpectedInPhase);
@@ -923,10 +1159,22 @@ impl Controller {
             }
         };
         let robot_ready = self.robot.as_ref().is_some_and(|r| r.mode == RobotMode::Normal);
-        match (self.geometry.as_ref().map(|(t, _)| *t), self.current_depth(), robot_ready) {
+        match (
+            self.geometry.as_ref().map(|(t, _)| *t),
+            self.current_depth(),
+            robot_ready,
+        ) {
             (Some(target), Some(depth), true) => {
                 self.guard_last = [Decision::Pass; Hazard::ALL.len() + 1];
-                self.transition(Phase::Retract { target, depth, settled: 0, abort }, Cause::Operator);
+                self.transition(
+                    Phase::Retract {
+                        target,
+                        depth,
+                        settled: 0,
+                        abort,
+                    },
+                    Cause::Operator,
+                );
             }
             _ => self.reject_input(InputFault::UnexpectedInPhase),
         }
@@ -939,16 +1187,20 @@ impl Controller {
             self.reject_input(InputFault::NonFinite);
             return;
         }
-        if let Some(prev) = &self.injector {
-            if s.time_ns <= prev.time_ns && self.enabled(Hazard::H11Input) {
-                self.reject_input(InputFault::StaleTimestamp);
-                return;
-            }
+        if let Some(prev) = &self.injector
+            && s.time_ns <= prev.time_ns
+            && self.enabled(Hazard::H11Input)
+        {
+            self.reject_input(InputFault::StaleTimestamp);
+            return;
         }
         let prev = self.injector.replace(s.clone());
         let g = &self.config.guards;
         let (force_max, drop_rate_max, drop_min) = (g.force_max_n, g.force_drop_rate_n_s, g.force_drop_min_n);
-        let in_contact = matches!(self.phase, Phase::Insert { .. } | Phase::Retract { .. } | Phase::Approach { .. });
+        let in_contact = matches!(
+            self.phase,
+            Phase::Insert { .. } | Phase::Retract { .. } | Phase::Approach { .. }
+        );
         if in_contact && self.enabled(Hazard::H7Force) {
             if s.force_n > force_max {
                 self.hold(Hazard::H7Force, Quantity::ForceN, 0, s.force_n, force_max);
@@ -965,12 +1217,20 @@ impl Controller {
                 }
             }
         }
-        if let Phase::Detach { target } = self.phase {
-            if !s.needle_attached {
-                self.timers[Timer::Detach as usize] = None;
-                let depth = self.current_depth().unwrap_or(0.0);
-                self.transition(Phase::Retract { target, depth, settled: 0, abort: false }, Cause::Completed);
-            }
+        if let Phase::Detach { target } = self.phase
+            && !s.needle_attached
+        {
+            self.timers[Timer::Detach as usize] = None;
+            let depth = self.current_depth().unwrap_or(0.0);
+            self.transition(
+                Phase::Retract {
+                    target,
+                    depth,
+                    settled: 0,
+                    abort: false,
+                },
+                Cause::Completed,
+            );
         }
     }
 
@@ -991,15 +1251,23 @@ impl Controller {
                 return;
             }
         };
-        if let Some(prev) = &self.tracker {
-            if s.time_ns <= prev.time_ns && self.enabled(Hazard::H11Input) {
-                self.reject_input(InputFault::StaleTimestamp);
-                return;
-            }
+        if let Some(prev) = &self.tracker
+            && s.time_ns <= prev.time_ns
+            && self.enabled(Hazard::H11Input)
+        {
+            self.reject_input(InputFault::StaleTimestamp);
+            return;
         }
-        let fix = TrackerFix { time_ns: s.time_ns, marker, patient };
+        let fix = TrackerFix {
+            time_ns: s.time_ns,
+            marker,
+            patient,
+        };
         self.tracker = Some(fix);
-        let deadline = s.time_ns.max(self.now).saturating_add(self.config.guards.tracker_max_age_ns);
+        let deadline = s
+            .time_ns
+            .max(self.now)
+            .saturating_add(self.config.guards.tracker_max_age_ns);
         self.timers[Timer::TrackerWatchdog as usize] = Some(deadline);
 
         // Tip estimate.
@@ -1015,8 +1283,14 @@ impl Controller {
             _ => self.tip_filter = None,
         }
 
-        if let (Phase::Acquire { view, step: AcquireStep::Measure { config, samples } }, Some(m), Some(p)) =
-            (self.phase, marker, patient)
+        if let (
+            Phase::Acquire {
+                view,
+                step: AcquireStep::Measure { config, samples },
+            },
+            Some(m),
+            Some(p),
+        ) = (self.phase, marker, patient)
         {
             self.measure_frame(view, config, samples, p.inverse() * m);
         }
@@ -1065,19 +1339,29 @@ impl Controller {
         if !finite && self.enabled(Hazard::H11Input) {
             self.reject_input(InputFault::NonFinite);
             if self.phase.is_motion() {
-                self.hold(Hazard::H5Stale, Quantity::RobotAgeNs, 0, f64::INFINITY, self.robot_max_age() as f64);
+                self.hold(
+                    Hazard::H5Stale,
+                    Quantity::RobotAgeNs,
+                    0,
+                    f64::INFINITY,
+                    self.robot_max_age() as f64,
+                );
             }
             return;
         }
-        if let Some(prev) = &self.robot {
-            if s.time_ns <= prev.time_ns && self.enabled(Hazard::H11Input) {
-                self.reject_input(InputFault::StaleTimestamp);
-                return;
-            }
+        if let Some(prev) = &self.robot
+            && s.time_ns <= prev.time_ns
+            && self.enabled(Hazard::H11Input)
+        {
+            self.reject_input(InputFault::StaleTimestamp);
+            return;
         }
         self.robot = Some(s.clone());
         let period = self.config.motion.control_period_ns;
-        let deadline = s.time_ns.max(self.now).saturating_add(self.robot_max_age().saturating_add(period / 2));
+        let deadline = s
+            .time_ns
+            .max(self.now)
+            .saturating_add(self.robot_max_age().saturating_add(period / 2));
         self.timers[Timer::RobotWatchdog as usize] = Some(deadline);
 
         // H8: the robot's own safety system.
@@ -1117,7 +1401,13 @@ impl Controller {
         if self.enabled(Hazard::H5Stale) {
             let robot_age = self.now.saturating_sub(s.time_ns);
             if robot_age > self.robot_max_age() {
-                self.hold(Hazard::H5Stale, Quantity::RobotAgeNs, 0, robot_age as f64, self.robot_max_age() as f64);
+                self.hold(
+                    Hazard::H5Stale,
+                    Quantity::RobotAgeNs,
+                    0,
+                    robot_age as f64,
+                    self.robot_max_age() as f64,
+                );
                 return;
             }
             let limit = self.config.guards.tracker_max_age_ns;
@@ -1146,10 +1436,18 @@ impl Controller {
         };
 
         let motion = match self.phase {
-            Phase::Acquire { view, step: AcquireStep::MoveToConfig { config } } => self.acquire_motion(s, &est, view, config, dt),
+            Phase::Acquire {
+                view,
+                step: AcquireStep::MoveToConfig { config },
+            } => self.acquire_motion(s, &est, view, config, dt),
             Phase::Approach { target, settled } => self.approach_motion(s, &est, target, settled, dt),
             Phase::Insert { target, depth, settled } => self.insert_motion(s, &est, target, depth, settled, dt),
-            Phase::Retract { target, depth, settled, abort } => self.retract_motion(s, &est, target, depth, settled, abort, dt),
+            Phase::Retract {
+                target,
+                depth,
+                settled,
+                abort,
+            } => self.retract_motion(s, &est, target, depth, settled, abort, dt),
             Phase::Idle
             | Phase::Acquire { .. }
             | Phase::Register { .. }
@@ -1174,7 +1472,11 @@ impl Controller {
         let (m, p) = (fix.marker?, fix.patient?);
         let sf_from_tip = p.inverse() * m * chain.marker_from_tip;
         let axis = sf_from_tip.transform_direction(&Direction::from_unit(Vector3::z_axis()));
-        Some(TipEstimate { position: self.tip_filter?, axis, rb_from_sf: chain.rb_from_tracker * p })
+        Some(TipEstimate {
+            position: self.tip_filter?,
+            axis,
+            rb_from_sf: chain.rb_from_tracker * p,
+        })
     }
 
     /// Joint-space move to a taught configuration (before registration, H1: free-space speed,
@@ -1204,10 +1506,18 @@ impl Controller {
         let chain = self.chain?;
         let j = self.kin.jacobian(&s.q, &chain.flange_from_tip);
         let limit = self.config.guards.free_speed_mm_s;
-        self.limit_and_check(s, &j, qd, limit, dt).map(|qd| Motion::Move(qd, None))
+        self.limit_and_check(s, &j, qd, limit, dt)
+            .map(|qd| Motion::Move(qd, None))
     }
 
-    fn approach_motion(&mut self, s: &RobotState, est: &TipEstimate, target: u8, settled: u16, dt: f64) -> Option<Motion> {
+    fn approach_motion(
+        &mut self,
+        s: &RobotState,
+        est: &TipEstimate,
+        target: u8,
+        settled: u16,
+        dt: f64,
+    ) -> Option<Motion> {
         let (_, g) = self.geometry.as_ref()?;
         let line = g.line;
         let permit = self.permit.as_ref()?.clone();
@@ -1217,14 +1527,29 @@ impl Controller {
         let dir = line.direction();
         let err = start.distance(&est.position);
         let ang = est.axis.angle_to(&dir);
-        let settled = if err <= m.arrive_tolerance_mm && ang <= m.arrive_tolerance_rad { settled + 1 } else { 0 };
+        let settled = if err <= m.arrive_tolerance_mm && ang <= m.arrive_tolerance_rad {
+            settled + 1
+        } else {
+            0
+        };
         if settled >= m.settle_cycles {
-            self.transition(Phase::Insert { target, depth: -standoff, settled: 0 }, Cause::Completed);
+            self.transition(
+                Phase::Insert {
+                    target,
+                    depth: -standoff,
+                    settled: 0,
+                },
+                Cause::Completed,
+            );
             return self.insert_motion(s, est, target, -standoff, 0, dt);
         }
         self.phase = Phase::Approach { target, settled };
         let limit = self.config.guards.free_speed_mm_s.min(m.free_speed_mm_s);
-        let setpoint = TipSetpoint { target, position: start, depth_mm: -standoff };
+        let setpoint = TipSetpoint {
+            target,
+            position: start,
+            depth_mm: -standoff,
+        };
         self.line_motion(&permit, s, est, start, dir, Vector::zeros(), limit, dt)
             .map(|qd| Motion::Move(qd, Some(setpoint)))
             .or(Some(Motion::Hold))
@@ -1245,7 +1570,12 @@ impl Controller {
     /// H2 and H3 on the tip estimate; returns false when a guard stopped the robot.
     fn line_guards(&mut self, est: &TipEstimate, line: &foramen_geometry::Line<PatientRef>) -> bool {
         let g = &self.config.guards;
-        let (warn, stop, axis_stop, over) = (g.lateral_warn_mm, g.lateral_stop_mm, g.axis_stop_rad, g.overshoot_stop_mm);
+        let (warn, stop, axis_stop, over) = (
+            g.lateral_warn_mm,
+            g.lateral_stop_mm,
+            g.axis_stop_rad,
+            g.overshoot_stop_mm,
+        );
         let depth = line.depth_of(&est.position);
         if depth > 0.0 && self.enabled(Hazard::H2Deviation) {
             let lateral = line.lateral_distance(&est.position);
@@ -1260,11 +1590,28 @@ impl Controller {
             }
             if lateral >= warn {
                 if self.guard_last[hazard_slot(Hazard::H2Deviation)] != Decision::Warn {
-                    self.push_command(Command::Alarm { hazard: Hazard::H2Deviation, warning: true });
+                    self.push_command(Command::Alarm {
+                        hazard: Hazard::H2Deviation,
+                        warning: true,
+                    });
                 }
-                self.guard(Hazard::H2Deviation, Quantity::LateralMm, 0, lateral, warn, Decision::Warn);
+                self.guard(
+                    Hazard::H2Deviation,
+                    Quantity::LateralMm,
+                    0,
+                    lateral,
+                    warn,
+                    Decision::Warn,
+                );
             } else {
-                self.guard(Hazard::H2Deviation, Quantity::LateralMm, 0, lateral, warn, Decision::Pass);
+                self.guard(
+                    Hazard::H2Deviation,
+                    Quantity::LateralMm,
+                    0,
+                    lateral,
+                    warn,
+                    Decision::Pass,
+                );
             }
         }
         let overshoot = depth - line.length();
@@ -1275,7 +1622,15 @@ impl Controller {
         true
     }
 
-    fn insert_motion(&mut self, s: &RobotState, est: &TipEstimate, target: u8, depth: f64, settled: u16, dt: f64) -> Option<Motion> {
+    fn insert_motion(
+        &mut self,
+        s: &RobotState,
+        est: &TipEstimate,
+        target: u8,
+        depth: f64,
+        settled: u16,
+        dt: f64,
+    ) -> Option<Motion> {
         let (_, g) = self.geometry.as_ref()?;
         let (line, zone_ok) = (g.line, g.zone.signed_depth(&est.position) <= 0.0);
         let permit = self.permit.as_ref()?.clone();
@@ -1285,7 +1640,11 @@ impl Controller {
         let m = &self.config.motion;
         let len = line.length();
         let est_depth = line.depth_of(&est.position);
-        let speed = if depth >= len - self.config.guards.final_zone_mm { m.final_speed_mm_s } else { m.insert_speed_mm_s };
+        let speed = if depth >= len - self.config.guards.final_zone_mm {
+            m.final_speed_mm_s
+        } else {
+            m.insert_speed_mm_s
+        };
         let lead = 1.0;
         let advanced = (depth + speed * dt).min(len);
         // H3: the setpoint never passes the target, and never runs more than `lead` ahead of the
@@ -1301,24 +1660,51 @@ impl Controller {
         let settled = if new_depth >= len && err <= tol { settled + 1 } else { 0 };
         if settled >= settle_cycles {
             let now = self.now;
-            self.push_trace(Trace::InsertionComplete { time_ns: now, target, tip: est.position, error_mm: err, in_zone: zone_ok });
+            self.push_trace(Trace::InsertionComplete {
+                time_ns: now,
+                target,
+                tip: est.position,
+                error_mm: err,
+                in_zone: zone_ok,
+            });
             self.stop(StopCause::Arrived);
             self.transition(Phase::Detach { target }, Cause::Completed);
             self.push_command(Command::DetachNeedle);
             self.timers[Timer::Detach as usize] = Some(self.now.saturating_add(self.config.detach_timeout_ns));
             return None;
         }
-        self.phase = Phase::Insert { target, depth: new_depth, settled };
-        let v_ff = if new_depth < len { line.direction() * speed } else { Vector::zeros() };
+        self.phase = Phase::Insert {
+            target,
+            depth: new_depth,
+            settled,
+        };
+        let v_ff = if new_depth < len {
+            line.direction() * speed
+        } else {
+            Vector::zeros()
+        };
         let limit = self.tissue_limit(new_depth.max(est_depth), len);
-        let setpoint = TipSetpoint { target, position: setpoint_pos, depth_mm: new_depth };
+        let setpoint = TipSetpoint {
+            target,
+            position: setpoint_pos,
+            depth_mm: new_depth,
+        };
         self.line_motion(&permit, s, est, setpoint_pos, line.direction(), v_ff, limit, dt)
             .map(|qd| Motion::Move(qd, Some(setpoint)))
             .or(Some(Motion::Hold))
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn retract_motion(&mut self, s: &RobotState, est: &TipEstimate, target: u8, depth: f64, settled: u16, abort: bool, dt: f64) -> Option<Motion> {
+    fn retract_motion(
+        &mut self,
+        s: &RobotState,
+        est: &TipEstimate,
+        target: u8,
+        depth: f64,
+        settled: u16,
+        abort: bool,
+        dt: f64,
+    ) -> Option<Motion> {
         let (_, g) = self.geometry.as_ref()?;
         let line = g.line;
         if !self.line_guards(est, &line) {
@@ -1328,13 +1714,21 @@ impl Controller {
         let standoff = m.standoff_mm;
         let len = line.length();
         let est_depth = line.depth_of(&est.position);
-        let speed = if depth > 0.0 { m.retract_speed_mm_s } else { m.free_speed_mm_s.min(m.retract_speed_mm_s * 5.0) };
+        let speed = if depth > 0.0 {
+            m.retract_speed_mm_s
+        } else {
+            m.free_speed_mm_s.min(m.retract_speed_mm_s * 5.0)
+        };
         let lead = 1.0;
         let backed = (depth - speed * dt).max(-standoff);
         let new_depth = if backed >= est_depth - lead { backed } else { depth };
         let start = line.point_at(-standoff);
         let err = est.position.distance(&start);
-        let settled = if new_depth <= -standoff && err <= m.arrive_tolerance_mm { settled + 1 } else { 0 };
+        let settled = if new_depth <= -standoff && err <= m.arrive_tolerance_mm {
+            settled + 1
+        } else {
+            0
+        };
         if settled >= m.settle_cycles {
             self.stop(StopCause::Arrived);
             if abort {
@@ -1353,11 +1747,24 @@ impl Controller {
             self.begin_target(Cause::Completed);
             return None;
         }
-        self.phase = Phase::Retract { target, depth: new_depth, settled, abort };
+        self.phase = Phase::Retract {
+            target,
+            depth: new_depth,
+            settled,
+            abort,
+        };
         let setpoint_pos = line.point_at(new_depth);
-        let v_ff = if new_depth > -standoff { line.direction() * -speed } else { Vector::zeros() };
+        let v_ff = if new_depth > -standoff {
+            line.direction() * -speed
+        } else {
+            Vector::zeros()
+        };
         let limit = self.tissue_limit(new_depth.max(est_depth), len + self.config.guards.final_zone_mm + 1.0);
-        let setpoint = TipSetpoint { target, position: setpoint_pos, depth_mm: new_depth };
+        let setpoint = TipSetpoint {
+            target,
+            position: setpoint_pos,
+            depth_mm: new_depth,
+        };
         self.retract_line_motion(s, est, setpoint_pos, line.direction(), v_ff, limit, dt)
             .map(|qd| Motion::Move(qd, Some(setpoint)))
             .or(Some(Motion::Hold))
@@ -1441,7 +1848,14 @@ impl Controller {
 
     /// H4 (joint speed and acceleration, tip speed) and H10 (joint limits) on a candidate
     /// joint velocity. Scaling preserves the direction of motion.
-    fn limit_and_check(&mut self, s: &RobotState, j: &nalgebra::Matrix6<f64>, mut qd: [f64; 6], tip_limit: f64, dt: f64) -> Option<[f64; 6]> {
+    fn limit_and_check(
+        &mut self,
+        s: &RobotState,
+        j: &nalgebra::Matrix6<f64>,
+        mut qd: [f64; 6],
+        tip_limit: f64,
+        dt: f64,
+    ) -> Option<[f64; 6]> {
         if !qd.iter().all(|x| x.is_finite()) {
             self.fault();
             return None;
@@ -1497,7 +1911,14 @@ impl Controller {
         }
         match limited {
             Some((q, i, v, t)) => self.guard(Hazard::H4Speed, q, i, v, t, Decision::Limit),
-            None => self.guard(Hazard::H4Speed, Quantity::TipSpeedMmS, 0, 0.0, tip_limit, Decision::Pass),
+            None => self.guard(
+                Hazard::H4Speed,
+                Quantity::TipSpeedMmS,
+                0,
+                0.0,
+                tip_limit,
+                Decision::Pass,
+            ),
         }
         // H10: software joint limits, on the position reached after this cycle.
         if self.enabled(Hazard::H10Joint) {

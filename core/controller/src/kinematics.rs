@@ -19,9 +19,7 @@
 
 use core::f64::consts::{FRAC_PI_2, PI};
 
-use foramen_geometry::nalgebra::{
-    Isometry3, Matrix6, Quaternion, Translation3, UnitQuaternion, Vector3, Vector6,
-};
+use foramen_geometry::nalgebra::{Isometry3, Matrix6, Quaternion, Translation3, UnitQuaternion, Vector3, Vector6};
 use foramen_geometry::{Flange, Frame, NeedleTip, Pose, RobotBase};
 use serde::{Deserialize, Serialize};
 
@@ -162,13 +160,7 @@ impl JointLimits {
             let hi = self.position_max[i];
             let v = self.velocity_max[i];
             let a = self.acceleration_max[i];
-            lo.is_finite()
-                && hi.is_finite()
-                && lo <= hi
-                && v.is_finite()
-                && v > 0.0
-                && a.is_finite()
-                && a > 0.0
+            lo.is_finite() && hi.is_finite() && lo <= hi && v.is_finite() && v > 0.0 && a.is_finite() && a > 0.0
         })
     }
 
@@ -215,12 +207,7 @@ impl JointLimits {
     /// limit. A `dt` that is not finite and positive cannot bound anything and is reported as
     /// `Some((0, f64::INFINITY))`.
     #[must_use]
-    pub fn check_acceleration(
-        &self,
-        qd_new: &[f64; 6],
-        qd_old: &[f64; 6],
-        dt: f64,
-    ) -> Option<(usize, f64)> {
+    pub fn check_acceleration(&self, qd_new: &[f64; 6], qd_old: &[f64; 6], dt: f64) -> Option<(usize, f64)> {
         if !(dt.is_finite() && dt > 0.0) {
             return Some((0, f64::INFINITY));
         }
@@ -287,10 +274,7 @@ pub struct Kinematics {
 /// takes `current` to `target` in unit time): rows 0..3 are `target − current` positions (mm),
 /// rows 3..6 the rotation vector (rad) of `R_target · R_currentᵀ`, both in the base frame.
 #[must_use]
-pub fn pose_error<F: Frame>(
-    target: &Pose<RobotBase, F>,
-    current: &Pose<RobotBase, F>,
-) -> Vector6<f64> {
+pub fn pose_error<F: Frame>(target: &Pose<RobotBase, F>, current: &Pose<RobotBase, F>) -> Vector6<f64> {
     let dp = target.translation() - current.translation();
     let dr = (target.rotation() * current.rotation().inverse()).scaled_axis();
     Vector6::new(dp.x, dp.y, dp.z, dr.x, dr.y, dr.z)
@@ -302,8 +286,7 @@ fn dh_link(theta: f64, d: f64, a: f64, alpha: f64) -> Isometry3<f64> {
     let (sh, ch) = (libm::sin(0.5 * theta), libm::cos(0.5 * theta));
     let (sa, ca) = (libm::sin(0.5 * alpha), libm::cos(0.5 * alpha));
     // Rz(θ)·Rx(α) as a quaternion: (cos θ/2, 0, 0, sin θ/2) ⊗ (cos α/2, sin α/2, 0, 0).
-    let rotation =
-        UnitQuaternion::new_unchecked(Quaternion::new(ch * ca, ch * sa, sh * sa, sh * ca));
+    let rotation = UnitQuaternion::new_unchecked(Quaternion::new(ch * ca, ch * sa, sh * sa, sh * ca));
     Isometry3::from_parts(Translation3::new(a * ct, a * st, d), rotation)
 }
 
@@ -346,11 +329,7 @@ impl Kinematics {
     /// The pose of the needle tip in the robot base at `q`, given the calibrated tool transform
     /// `T^Flange_Tip`.
     #[must_use]
-    pub fn tool_pose(
-        &self,
-        q: &[f64; 6],
-        tool: &Pose<Flange, NeedleTip>,
-    ) -> Pose<RobotBase, NeedleTip> {
+    pub fn tool_pose(&self, q: &[f64; 6], tool: &Pose<Flange, NeedleTip>) -> Pose<RobotBase, NeedleTip> {
         self.forward(q) * *tool
     }
 
@@ -420,11 +399,7 @@ impl Kinematics {
     /// exact inverse `J⁻¹ v`. Returns `None` when an input or the result is not finite, or when
     /// the system cannot be factorised (singular with no damping).
     #[must_use]
-    pub fn dls_solve(
-        j: &Matrix6<f64>,
-        twist: &Vector6<f64>,
-        params: &DlsParams,
-    ) -> Option<Vector6<f64>> {
+    pub fn dls_solve(j: &Matrix6<f64>, twist: &Vector6<f64>, params: &DlsParams) -> Option<Vector6<f64>> {
         if !j.iter().chain(twist.iter()).all(|v| v.is_finite()) {
             return None;
         }
@@ -471,11 +446,7 @@ impl Kinematics {
         tol_mm: f64,
         tol_rad: f64,
     ) -> Option<[f64; 6]> {
-        if !target.is_finite()
-            || !seed.iter().all(|v| v.is_finite())
-            || tol_mm.is_nan()
-            || tol_rad.is_nan()
-        {
+        if !target.is_finite() || !seed.iter().all(|v| v.is_finite()) || tol_mm.is_nan() || tol_rad.is_nan() {
             return None;
         }
         let params = DlsParams::default();
@@ -511,10 +482,7 @@ impl Kinematics {
 
 #[cfg(test)]
 mod tests {
-    use super::{
-        CHARACTERISTIC_LENGTH_MM, DhParams, DlsParams, JointLimits, Kinematics, RobotModel,
-        pose_error,
-    };
+    use super::{CHARACTERISTIC_LENGTH_MM, DhParams, DlsParams, JointLimits, Kinematics, RobotModel, pose_error};
     use core::f64::consts::{FRAC_PI_2, PI};
     use foramen_geometry::nalgebra::{Matrix6, UnitQuaternion, Vector3, Vector6};
     use foramen_geometry::{Flange, NeedleTip, Pose, RobotBase};
@@ -617,8 +585,7 @@ mod tests {
                     let plus = k.tool_pose(&add_to_joint(q, i, h), &tool);
                     let minus = k.tool_pose(&add_to_joint(q, i, -h), &tool);
                     let lin_fd = (plus.translation() - minus.translation()) / (2.0 * h);
-                    let ang_fd =
-                        (plus.rotation() * minus.rotation().inverse()).scaled_axis() / (2.0 * h);
+                    let ang_fd = (plus.rotation() * minus.rotation().inverse()).scaled_axis() / (2.0 * h);
                     let lin = j.fixed_view::<3, 1>(0, i).into_owned();
                     let ang = j.fixed_view::<3, 1>(3, i).into_owned();
                     let lin_err = (lin - lin_fd).norm();
@@ -627,10 +594,7 @@ mod tests {
                         lin_err <= 1e-5 * lin.norm().max(1.0),
                         "{model:?} q={q:?} col {i}: linear error {lin_err}"
                     );
-                    assert!(
-                        ang_err <= 1e-5,
-                        "{model:?} q={q:?} col {i}: angular error {ang_err}"
-                    );
+                    assert!(ang_err <= 1e-5, "{model:?} q={q:?} col {i}: angular error {ang_err}");
                 }
             }
         }
@@ -690,10 +654,7 @@ mod tests {
                 let j = k.jacobian(q, &tool);
                 let qd = Kinematics::dls_solve(&j, &v, &params).expect("solvable");
                 let back = j * qd;
-                assert!(
-                    (back - v).norm() < 1e-9 * v.norm(),
-                    "{model:?} q={q:?}: {back:?}"
-                );
+                assert!((back - v).norm() < 1e-9 * v.norm(), "{model:?} q={q:?}: {back:?}");
             }
         }
     }
@@ -754,10 +715,8 @@ mod tests {
         let a = k.forward(&CONFIGS[0]);
         assert!(pose_error(&a, &a).norm() < 1e-15);
         let rot = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.1);
-        let b: Pose<RobotBase, Flange> = Pose::from_parts(
-            a.translation() + Vector3::new(1.0, 2.0, 3.0),
-            rot * a.rotation(),
-        );
+        let b: Pose<RobotBase, Flange> =
+            Pose::from_parts(a.translation() + Vector3::new(1.0, 2.0, 3.0), rot * a.rotation());
         let e = pose_error(&b, &a);
         assert!((e - Vector6::new(1.0, 2.0, 3.0, 0.0, 0.0, 0.1)).norm() < 1e-12);
     }
@@ -774,24 +733,16 @@ mod tests {
                 for (s, p) in seed.iter_mut().zip(perturbation.iter()) {
                     *s += p;
                 }
-                let sol = k
-                    .inverse(&target, &seed, &limits, 100, 1e-6, 1e-9)
-                    .expect("converges");
+                let sol = k.inverse(&target, &seed, &limits, 100, 1e-6, 1e-9).expect("converges");
                 let (dp, dr) = k.forward(&sol).difference(&target);
-                assert!(
-                    dp <= 1e-6 && dr <= 1e-9,
-                    "{model:?} q={q:?}: {dp} mm, {dr} rad"
-                );
+                assert!(dp <= 1e-6 && dr <= 1e-9, "{model:?} q={q:?}: {dp} mm, {dr} rad");
                 assert!(limits.contains(&sol));
                 // A small perturbation stays in the same IK branch.
                 for (a, b) in sol.iter().zip(q.iter()) {
                     assert!((a - b).abs() < 1e-6, "{sol:?} vs {q:?}");
                 }
                 // Deterministic.
-                assert_eq!(
-                    Some(sol),
-                    k.inverse(&target, &seed, &limits, 100, 1e-6, 1e-9)
-                );
+                assert_eq!(Some(sol), k.inverse(&target, &seed, &limits, 100, 1e-6, 1e-9));
             }
         }
     }
@@ -803,8 +754,7 @@ mod tests {
         let q = CONFIGS[0];
         let target = k.forward(&q);
         // Out of reach (3 m from the base).
-        let far: Pose<RobotBase, Flange> =
-            Pose::from_parts(Vector3::new(3000.0, 0.0, 0.0), target.rotation());
+        let far: Pose<RobotBase, Flange> = Pose::from_parts(Vector3::new(3000.0, 0.0, 0.0), target.rotation());
         assert!(k.inverse(&far, &q, &limits, 200, 1e-3, 1e-6).is_none());
         // Not enough iterations.
         let seed = [q[0] + 0.3, q[1] - 0.3, q[2] + 0.3, q[3], q[4], q[5]];
@@ -816,10 +766,7 @@ mod tests {
         // Non-finite inputs.
         let mut nan_seed = q;
         nan_seed[3] = f64::NAN;
-        assert!(
-            k.inverse(&target, &nan_seed, &limits, 100, 1e-6, 1e-9)
-                .is_none()
-        );
+        assert!(k.inverse(&target, &nan_seed, &limits, 100, 1e-6, 1e-9).is_none());
         // Zero iterations: succeeds only when the seed already satisfies the tolerance.
         assert_eq!(k.inverse(&target, &q, &limits, 0, 1e-6, 1e-9), Some(q));
     }
@@ -880,10 +827,7 @@ mod tests {
     fn velocity_and_acceleration_checks() {
         let l = JointLimits::mechanical(RobotModel::Ur10);
         assert_eq!(l.check_velocity(&[2.0, -2.0, 3.0, -3.0, 3.1, -3.1]), None);
-        assert_eq!(
-            l.check_velocity(&[0.0, -2.2, 3.5, 0.0, 0.0, 0.0]),
-            Some((1, -2.2))
-        );
+        assert_eq!(l.check_velocity(&[0.0, -2.2, 3.5, 0.0, 0.0, 0.0]), Some((1, -2.2)));
         assert_eq!(l.check_velocity(&[0.0, 0.0, 0.0, 0.0, 0.0, PI]), None); // limit itself is allowed
         let inf = l.check_velocity(&[0.0, 0.0, 0.0, f64::INFINITY, 0.0, 0.0]);
         assert_eq!(inf, Some((3, f64::INFINITY)));
@@ -894,14 +838,8 @@ mod tests {
         assert_eq!(l.check_acceleration(&[0.02; 6], &old, 0.01), None); // 2 rad/s²
         let acc = l.check_acceleration(&[0.0, 0.0, 0.0, 0.0, -0.03, 0.0], &old, 0.01);
         assert!(matches!(acc, Some((4, a)) if (a + 3.0).abs() < 1e-12));
-        assert_eq!(
-            l.check_acceleration(&old, &old, 0.0),
-            Some((0, f64::INFINITY))
-        );
-        assert_eq!(
-            l.check_acceleration(&old, &old, f64::NAN),
-            Some((0, f64::INFINITY))
-        );
+        assert_eq!(l.check_acceleration(&old, &old, 0.0), Some((0, f64::INFINITY)));
+        assert_eq!(l.check_acceleration(&old, &old, f64::NAN), Some((0, f64::INFINITY)));
     }
 
     #[test]
@@ -913,10 +851,7 @@ mod tests {
         let bytes = postcard::to_allocvec(&limits).unwrap();
         assert_eq!(postcard::from_bytes::<JointLimits>(&bytes).unwrap(), limits);
         let bytes = postcard::to_allocvec(&RobotModel::Ur10e).unwrap();
-        assert_eq!(
-            postcard::from_bytes::<RobotModel>(&bytes).unwrap(),
-            RobotModel::Ur10e
-        );
+        assert_eq!(postcard::from_bytes::<RobotModel>(&bytes).unwrap(), RobotModel::Ur10e);
         let params = DlsParams::default();
         let bytes = postcard::to_allocvec(&params).unwrap();
         assert_eq!(postcard::from_bytes::<DlsParams>(&bytes).unwrap(), params);

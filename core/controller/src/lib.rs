@@ -13,6 +13,10 @@
 //! ([`config::GuardThresholds`], [`config::RegistrationChecks`]) and tests.
 #![no_std]
 #![forbid(unsafe_code)]
+// `!(x <= limit)` is deliberate throughout: it is true for NaN, so a NaN fails every check.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+// Joint loops index several parallel 6-arrays; `for i in 0..6` reads best.
+#![allow(clippy::needless_range_loop)]
 
 pub mod config;
 mod controller;

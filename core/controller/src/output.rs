@@ -36,6 +36,7 @@ pub enum StopCause {
 
 /// A command to a device. Drained with `poll_command` after every input.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[allow(clippy::large_enum_variant)] // no heap to box into; the queue is bounded
 pub enum Command {
     /// Joint velocities for the next cycle (`speedj`, rad/s). `setpoint` is present when the
     /// motion follows a planned line.

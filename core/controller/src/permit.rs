@@ -35,7 +35,12 @@ pub struct Rejection {
 }
 
 fn reject(check: RegistrationCheck, index: usize, value: f64, threshold: f64) -> Rejection {
-    Rejection { check, index: index as u8, value, threshold }
+    Rejection {
+        check,
+        index: index as u8,
+        value,
+        threshold,
+    }
 }
 
 /// The planned line and safety zone of one target, expressed in the patient reference frame
@@ -72,8 +77,14 @@ impl VerifiedRegistration {
     pub fn target_geometry(&self, plan: &Plan, target: u8) -> Option<TargetGeometry> {
         let t = plan.targets.get(usize::from(target))?;
         let pose = self.sf_from_ct(t.vertebra)?;
-        let line = Line { entry: pose * t.line.entry, target: pose * t.line.target };
-        Some(TargetGeometry { line, zone: t.zone.transformed(&pose) })
+        let line = Line {
+            entry: pose * t.line.entry,
+            target: pose * t.line.target,
+        };
+        Some(TargetGeometry {
+            line,
+            zone: t.zone.transformed(&pose),
+        })
     }
 }
 
@@ -108,11 +119,19 @@ pub fn verify(result: &RegistrationResult, inputs: &VerifyInputs<'_>) -> Result<
     use RegistrationCheck as C;
     let c = inputs.checks;
     if result.request_id != inputs.request_id {
-        return Err(reject(C::UnknownRequest, 0, f64::from(result.request_id), f64::from(inputs.request_id)));
+        return Err(reject(
+            C::UnknownRequest,
+            0,
+            f64::from(result.request_id),
+            f64::from(inputs.request_id),
+        ));
     }
     let mut objects: Vec<(u8, Pose<PatientRef, Ct>), MAX_TARGETS> = Vec::new();
     for (i, o) in result.objects.iter().enumerate() {
-        let pose = o.sf_from_ct.validate().map_err(|_| reject(C::InvalidPose, i, 0.0, 0.0))?;
+        let pose = o
+            .sf_from_ct
+            .validate()
+            .map_err(|_| reject(C::InvalidPose, i, 0.0, 0.0))?;
         if !(o.intervertebral_mm.is_finite() && o.intervertebral_rad.is_finite()) {
             return Err(reject(C::InvalidPose, i, 0.0, 0.0));
         }
@@ -142,7 +161,12 @@ pub fn verify(result: &RegistrationResult, inputs: &VerifyInputs<'_>) -> Result<
         return Err(reject(C::SpreadRad, 0, m.spread_rad, c.max_spread_rad));
     }
     if device.len() != inputs.marker_in_sf.len() || device.is_empty() {
-        return Err(reject(C::DeviceCount, 0, device.len() as f64, inputs.marker_in_sf.len() as f64));
+        return Err(reject(
+            C::DeviceCount,
+            0,
+            device.len() as f64,
+            inputs.marker_in_sf.len() as f64,
+        ));
     }
     for (j, (reg, marker)) in device.iter().zip(inputs.marker_in_sf).enumerate() {
         let tracked = *marker * inputs.marker_from_device;
@@ -156,13 +180,27 @@ pub fn verify(result: &RegistrationResult, inputs: &VerifyInputs<'_>) -> Result<
     }
     for (i, o) in result.objects.iter().enumerate() {
         if o.intervertebral_mm > c.max_intervertebral_mm {
-            return Err(reject(C::IntervertebralMm, i, o.intervertebral_mm, c.max_intervertebral_mm));
+            return Err(reject(
+                C::IntervertebralMm,
+                i,
+                o.intervertebral_mm,
+                c.max_intervertebral_mm,
+            ));
         }
         if o.intervertebral_rad > c.max_intervertebral_rad {
-            return Err(reject(C::IntervertebralRad, i, o.intervertebral_rad, c.max_intervertebral_rad));
+            return Err(reject(
+                C::IntervertebralRad,
+                i,
+                o.intervertebral_rad,
+                c.max_intervertebral_rad,
+            ));
         }
     }
-    let permit = VerifiedRegistration { request_id: result.request_id, verified_at_ns: inputs.now_ns, objects };
+    let permit = VerifiedRegistration {
+        request_id: result.request_id,
+        verified_at_ns: inputs.now_ns,
+        objects,
+    };
     for (i, _) in inputs.plan.targets.iter().enumerate() {
         let Some(g) = permit.target_geometry(inputs.plan, i as u8) else {
             return Err(reject(C::MissingVertebra, i, 0.0, 0.0));
@@ -184,7 +222,11 @@ pub(crate) fn verify_unchecked_for_tests(result: &RegistrationResult, now_ns: u6
     for o in &result.objects {
         let _ = objects.push((o.vertebra, o.sf_from_ct.validate().ok()?));
     }
-    Some(VerifiedRegistration { request_id: result.request_id, verified_at_ns: now_ns, objects })
+    Some(VerifiedRegistration {
+        request_id: result.request_id,
+        verified_at_ns: now_ns,
+        objects,
+    })
 }
 
 /// Without the `guard-switches` feature H1 cannot be disabled, so this never mints a permit.

@@ -216,8 +216,10 @@ impl Phase {
     pub fn is_motion(&self) -> bool {
         matches!(
             self,
-            Phase::Acquire { step: AcquireStep::MoveToConfig { .. }, .. }
-                | Phase::Approach { .. }
+            Phase::Acquire {
+                step: AcquireStep::MoveToConfig { .. },
+                ..
+            } | Phase::Approach { .. }
                 | Phase::Insert { .. }
                 | Phase::Retract { .. }
         )

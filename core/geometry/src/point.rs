@@ -68,7 +68,10 @@ impl<F: Frame> Point<F> {
 
 impl<F: Frame> From<Point3<f64>> for Point<F> {
     fn from(coords: Point3<f64>) -> Self {
-        Self { coords, _frame: PhantomData }
+        Self {
+            coords,
+            _frame: PhantomData,
+        }
     }
 }
 

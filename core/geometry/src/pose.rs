@@ -72,7 +72,11 @@ impl<To: Frame, From: Frame> RawPose<To, From> {
     /// A raw pose from its parts.
     #[must_use]
     pub fn new(translation: [f64; 3], rotation_wxyz: [f64; 4]) -> Self {
-        Self { translation, rotation_wxyz, _frames: PhantomData }
+        Self {
+            translation,
+            rotation_wxyz,
+            _frames: PhantomData,
+        }
     }
 
     /// Checks finiteness and unit norm (within [`UNIT_QUATERNION_TOLERANCE`]) and returns the
@@ -99,7 +103,10 @@ impl<To: Frame, From: Frame> Pose<To, From> {
     /// Wraps an isometry that maps `From` coordinates into `To`.
     #[must_use]
     pub fn from_isometry(iso: Isometry3<f64>) -> Self {
-        Self { iso, _frames: PhantomData }
+        Self {
+            iso,
+            _frames: PhantomData,
+        }
     }
 
     /// A pose from a translation (mm, in `To`) and a rotation.

@@ -115,7 +115,11 @@ impl<F: Frame> ConvexZone<F> {
         let mut faces = heapless::Vec::new();
         for f in &self.faces {
             let n = r * nalgebra::Vector3::from(f.normal);
-            let face = HalfSpace { normal: [n.x, n.y, n.z], offset: f.offset + n.dot(&t), _frame: core::marker::PhantomData };
+            let face = HalfSpace {
+                normal: [n.x, n.y, n.z],
+                offset: f.offset + n.dot(&t),
+                _frame: core::marker::PhantomData,
+            };
             let _ = faces.push(face);
         }
         ConvexZone { faces }
@@ -128,9 +132,17 @@ impl<F: Frame> ConvexZone<F> {
         for axis in 0..3 {
             let mut n = [0.0; 3];
             n[axis] = 1.0;
-            let hi = HalfSpace { normal: n, offset: max.coords[axis], _frame: core::marker::PhantomData };
+            let hi = HalfSpace {
+                normal: n,
+                offset: max.coords[axis],
+                _frame: core::marker::PhantomData,
+            };
             n[axis] = -1.0;
-            let lo = HalfSpace { normal: n, offset: -min.coords[axis], _frame: core::marker::PhantomData };
+            let lo = HalfSpace {
+                normal: n,
+                offset: -min.coords[axis],
+                _frame: core::marker::PhantomData,
+            };
             let _ = faces.push(hi);
             let _ = faces.push(lo);
         }

@@ -15,5 +15,3 @@
 pub mod world;
 
 pub use world::{Fault, Input, RegistrationSource, RunOutcome, Scenario, ScenarioConfig, TargetOutcome};
-
-

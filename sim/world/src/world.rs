@@ -124,6 +124,8 @@ pub struct RunOutcome {
     pub moved_while_stale: bool,
     /// Simulated time at the end (ns).
     pub end_time_ns: u64,
+    /// When an injected tracker dropout began (ns).
+    pub dropout_started_ns: Option<u64>,
 }
 
 /// An input the loop will feed, with its arrival time.
@@ -168,6 +170,7 @@ pub struct Scenario {
 
 /// One controller input as fed (the unit a log records).
 #[derive(Clone, Debug, PartialEq)]
+#[allow(clippy::large_enum_variant)] // the plan event is large; inputs are stored once
 pub enum Input {
     /// `handle_event`.
     Event(Event),
@@ -199,11 +202,16 @@ impl Scenario {
 
         // The chain of frames (true values; the controller's calibration is taken as exact
         // here: calibration error is the calibration issue's subject).
-        let flange_from_tip: Pose<Flange, NeedleTip> = Pose::from_parts(Vector3::new(0.0, 0.0, 200.0), UnitQuaternion::identity());
-        let flange_from_marker: Pose<Flange, DeviceMarker> = Pose::from_parts(Vector3::new(80.0, 0.0, 60.0), UnitQuaternion::identity());
-        let rb_from_tracker: Pose<RobotBase, Tracker> =
-            Pose::from_parts(Vector3::new(-400.0, 1600.0, 900.0), rot(Vector3::z(), -1.9) * rot(Vector3::x(), 0.5));
-        let rb_from_sf: Pose<RobotBase, PatientRef> = Pose::from_parts(Vector3::new(-720.0, 60.0, 120.0), rot(Vector3::z(), 0.3));
+        let flange_from_tip: Pose<Flange, NeedleTip> =
+            Pose::from_parts(Vector3::new(0.0, 0.0, 200.0), UnitQuaternion::identity());
+        let flange_from_marker: Pose<Flange, DeviceMarker> =
+            Pose::from_parts(Vector3::new(80.0, 0.0, 60.0), UnitQuaternion::identity());
+        let rb_from_tracker: Pose<RobotBase, Tracker> = Pose::from_parts(
+            Vector3::new(-400.0, 1600.0, 900.0),
+            rot(Vector3::z(), -1.9) * rot(Vector3::x(), 0.5),
+        );
+        let rb_from_sf: Pose<RobotBase, PatientRef> =
+            Pose::from_parts(Vector3::new(-720.0, 60.0, 120.0), rot(Vector3::z(), 0.3));
         // CT (LPS) of a prone patient: left → −x, posterior → +z, superior → +y of the base.
         let m = Matrix3::new(-1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 1.0, 0.0);
         let ct_rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(m));
@@ -213,7 +221,10 @@ impl Scenario {
 
         // Two targets, left and right of the spine, oblique lines ~25° from vertical.
         let mut targets = heapless::Vec::new();
-        for (k, (tx, lean, side)) in [(-20.0, 0.35, Side::Left), (30.0, -0.35, Side::Right)].into_iter().enumerate() {
+        for (k, (tx, lean, side)) in [(-20.0, 0.35, Side::Left), (30.0, -0.35, Side::Right)]
+            .into_iter()
+            .enumerate()
+        {
             let target_rb = Point::<RobotBase>::new(-690.0 + tx, -170.0 + 20.0 * k as f64, 150.0);
             let dir = Vector3::new(lean, 0.15, -1.0).normalize();
             let entry_rb = Point::<RobotBase>::from(target_rb.coords - dir * 60.0);
@@ -224,7 +235,11 @@ impl Scenario {
                 Point::new(target.coords.x - half, target.coords.y - half, target.coords.z - half),
                 Point::new(target.coords.x + half, target.coords.y + half, target.coords.z + half),
             );
-            let label = if side == Side::Left { "L1/L2 left" } else { "L1/L2 right" };
+            let label = if side == Side::Left {
+                "L1/L2 left"
+            } else {
+                "L1/L2 right"
+            };
             let _ = targets.push(PlanTarget {
                 label: heapless::String::try_from(label).expect("short label"),
                 side,
@@ -235,12 +250,16 @@ impl Scenario {
                 needle_length_mm: 90.0,
             });
         }
-        let plan = Plan { targets, nominal_rb_from_ct: rb_from_ct.to_raw() };
+        let plan = Plan {
+            targets,
+            nominal_rb_from_ct: rb_from_ct.to_raw(),
+        };
 
         // Taught acquisition configurations: tip ~100 mm above the first entry, three tilts,
         // solved with the nominal model (as an operator teaching by hand-guiding would store
         // joint angles).
-        let seed_q = [0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0];
+        let h = core::f64::consts::FRAC_PI_2;
+        let seed_q = [0.0, -h, h, -h, -h, 0.0];
         let mut config = match cfg.robot {
             RobotModel::Ur10 => ControllerConfig::ur10(),
             RobotModel::Ur10e => ControllerConfig::ur10e(),
@@ -253,7 +272,9 @@ impl Scenario {
             let r = rot(Vector3::y(), tilt) * rot(Vector3::x(), core::f64::consts::PI);
             let tip: Pose<RobotBase, NeedleTip> = Pose::from_parts(p.coords, r);
             let flange = tip * flange_from_tip.inverse();
-            let q = nominal_kin.inverse(&flange, &seed_q, &limits, 300, 1e-6, 1e-8).expect("taught configuration reachable");
+            let q = nominal_kin
+                .inverse(&flange, &seed_q, &limits, 300, 1e-6, 1e-8)
+                .expect("taught configuration reachable");
             let _ = configs.push(q);
         }
         config.acquisition.configs = configs;
@@ -261,9 +282,12 @@ impl Scenario {
         config.calibration.flange_from_marker = flange_from_marker.to_raw();
         let marker_from_tip = flange_from_marker.inverse() * flange_from_tip;
         config.calibration.marker_from_tip = marker_from_tip.to_raw();
-        config.calibration.marker_from_device =
-            (flange_from_marker.inverse() * Pose::<Flange, foramen_geometry::Device>::from_parts(Vector3::new(0.0, 0.0, 60.0), UnitQuaternion::identity()))
-                .to_raw();
+        config.calibration.marker_from_device = (flange_from_marker.inverse()
+            * Pose::<Flange, foramen_geometry::Device>::from_parts(
+                Vector3::new(0.0, 0.0, 60.0),
+                UnitQuaternion::identity(),
+            ))
+        .to_raw();
         let q0 = config.acquisition.configs[0];
         let _ = rng.random::<u64>();
         Self {
@@ -309,7 +333,10 @@ impl Scenario {
     #[must_use]
     pub fn true_line(&self, t: usize) -> Line<PatientRef> {
         let l = &self.plan.targets[t].line;
-        Line { entry: self.sf_from_ct * l.entry, target: self.sf_from_ct * l.target }
+        Line {
+            entry: self.sf_from_ct * l.entry,
+            target: self.sf_from_ct * l.target,
+        }
     }
 
     /// Feeds one input to the controller, records it, and executes and records every command
@@ -341,11 +368,17 @@ impl Scenario {
                 self.cmd_until = now;
             }
             Command::PositionCarm { view } => {
-                self.pending.push((now + 2 * S, Pending::Operator(Operator::ConfirmView(*view))));
+                self.pending
+                    .push((now + 2 * S, Pending::Operator(Operator::ConfirmView(*view))));
             }
             Command::AcquireImage { request_id, view, kind } => {
                 self.image_id += 1;
-                let img = ImageArrived { request_id: *request_id, image_id: self.image_id, view: *view, kind: *kind };
+                let img = ImageArrived {
+                    request_id: *request_id,
+                    image_id: self.image_id,
+                    view: *view,
+                    kind: *kind,
+                };
                 self.pending.push((now + 400 * MS, Pending::Image(img)));
             }
             Command::RequestRegistration { request_id, .. } => {
@@ -362,8 +395,19 @@ impl Scenario {
     /// The registration worker's answer to `request_id` (see [`RegistrationSource`]).
     pub fn registration_result(&mut self, request_id: u32) -> RegistrationResult {
         let mut objects = heapless::Vec::new();
-        let _ = objects.push(RegisteredObject { vertebra: 0, sf_from_ct: self.sf_from_ct.to_raw(), intervertebral_mm: 0.0, intervertebral_rad: 0.0 });
-        let marker_from_device = self.controller.config().calibration.marker_from_device.validate().expect("valid");
+        let _ = objects.push(RegisteredObject {
+            vertebra: 0,
+            sf_from_ct: self.sf_from_ct.to_raw(),
+            intervertebral_mm: 0.0,
+            intervertebral_rad: 0.0,
+        });
+        let marker_from_device = self
+            .controller
+            .config()
+            .calibration
+            .marker_from_device
+            .validate()
+            .expect("valid");
         let mut device_in_sf = heapless::Vec::new();
         let configs = self.controller.config().acquisition.configs.clone();
         for q in &configs {
@@ -382,7 +426,12 @@ impl Scenario {
             request_id,
             objects,
             device_in_sf,
-            metrics: RegistrationMetrics { view_cost, converged: true, spread_mm: 0.1, spread_rad: 0.001 },
+            metrics: RegistrationMetrics {
+                view_cost,
+                converged: true,
+                spread_mm: 0.1,
+                spread_rad: 0.001,
+            },
         }
     }
 
@@ -391,10 +440,15 @@ impl Scenario {
     pub fn robot_tick(&mut self, now: u64) -> RobotState {
         let dt = self.period() as f64 * 1e-9;
         let qd = if now <= self.cmd_until { self.qd_cmd } else { [0.0; 6] };
-        for i in 0..6 {
-            self.q[i] += qd[i] * dt;
+        for (q, v) in self.q.iter_mut().zip(qd) {
+            *q += v * dt;
         }
-        RobotState { time_ns: now, q: self.q, qd, mode: RobotMode::Normal }
+        RobotState {
+            time_ns: now,
+            q: self.q,
+            qd,
+            mode: RobotMode::Normal,
+        }
     }
 
     /// Moves the patient (and its reference marker) by `offset` mm in the robot base frame.
@@ -416,7 +470,11 @@ impl Scenario {
     /// The injector's reading now (force from the true depth along the active line).
     pub fn injector_state(&mut self, now: u64) -> InjectorState {
         let force = self.injector_force();
-        InjectorState { time_ns: now, force_n: force, needle_attached: self.needle_attached }
+        InjectorState {
+            time_ns: now,
+            force_n: force,
+            needle_attached: self.needle_attached,
+        }
     }
 
     /// Delivers every scripted device answer (images, registration, operator confirmations,
@@ -491,8 +549,15 @@ impl Scenario {
         TrackerSample {
             time_ns: measured_at,
             frame: self.frame,
-            device_marker: if occluded { None } else { Some(Pose::<Tracker, DeviceMarker>::from_parts(mp, mr).to_raw()) },
-            patient_marker: Some(RawPose::<Tracker, PatientRef>::new([pp.x, pp.y, pp.z], [pr.w, pr.i, pr.j, pr.k])),
+            device_marker: if occluded {
+                None
+            } else {
+                Some(Pose::<Tracker, DeviceMarker>::from_parts(mp, mr).to_raw())
+            },
+            patient_marker: Some(RawPose::<Tracker, PatientRef>::new(
+                [pp.x, pp.y, pp.z],
+                [pr.w, pr.i, pr.j, pr.k],
+            )),
         }
     }
 
@@ -513,12 +578,17 @@ impl Scenario {
         let mut prev_tip: Option<(u64, Point<PatientRef>, u8)> = None;
         let mut moved_while_stale = false;
         let mut hold_since: Option<u64> = None;
+        let mut dropout_started = None;
         loop {
             // The earliest of: robot tick, tracker arrival, injector tick, pending, timeout.
             let tracker_arrival = next_tracker_measure + self.cfg.tracker_latency_ns;
             let pending_t = self.pending.iter().map(|(t, _)| *t).min().unwrap_or(u64::MAX);
             let timeout = self.controller.poll_timeout().unwrap_or(u64::MAX);
-            now = next_robot.min(tracker_arrival).min(next_injector).min(pending_t).min(timeout);
+            now = next_robot
+                .min(tracker_arrival)
+                .min(next_injector)
+                .min(pending_t)
+                .min(timeout);
             if now > self.cfg.max_time_ns {
                 break;
             }
@@ -529,7 +599,8 @@ impl Scenario {
                 let state = self.robot_tick(now);
                 let qd = state.qd;
                 let max_age = self.controller.config().guards.tracker_max_age_ns;
-                let stale = now.saturating_sub(self.last_visible_ns) > max_age + self.cfg.tracker_latency_ns + 3 * period;
+                let stale =
+                    now.saturating_sub(self.last_visible_ns) > max_age + self.cfg.tracker_latency_ns + 3 * period;
                 if stale && self.last_visible_ns > 0 && qd.iter().any(|v| v.abs() > 0.0) {
                     moved_while_stale = true;
                 }
@@ -560,10 +631,14 @@ impl Scenario {
                     prev_tip = Some((now, tip, t));
                     // Fault: tracker dropout at a depth.
                     for f in self.cfg.faults.clone() {
-                        let Fault::TrackerDropout { at_depth_mm, duration_ns } = f;
+                        let Fault::TrackerDropout {
+                            at_depth_mm,
+                            duration_ns,
+                        } = f;
                         if !self.dropout_done && phase == PhaseKind::Insert && depth >= at_depth_mm {
                             self.dropout_done = true;
                             self.occluded_until = Some(now + duration_ns);
+                            dropout_started = Some(now);
                         }
                     }
                 }
@@ -572,7 +647,11 @@ impl Scenario {
                     // The scripted operator resumes a transient hold after 2 s once data is back.
                     let data_ok = self.occluded_until.is_none_or(|t| now > t + 100 * MS);
                     if now - since > 2 * S && data_ok {
-                        if let foramen_controller::Phase::Hold { reason: Hazard::H5Stale, .. } = self.controller.phase() {
+                        if let foramen_controller::Phase::Hold {
+                            reason: Hazard::H5Stale,
+                            ..
+                        } = self.controller.phase()
+                        {
                             self.feed(now, Input::Event(Event::Operator(Operator::Resume)));
                         } else {
                             break;
@@ -603,7 +682,13 @@ impl Scenario {
             let completed: Vec<u8> = self
                 .traces
                 .iter()
-                .filter_map(|t| if let Trace::InsertionComplete { target, .. } = t { Some(*target) } else { None })
+                .filter_map(|t| {
+                    if let Trace::InsertionComplete { target, .. } = t {
+                        Some(*target)
+                    } else {
+                        None
+                    }
+                })
                 .collect();
             if completed.len() > outcome_targets.len() {
                 let t = *completed.last().expect("non-empty");
@@ -636,7 +721,13 @@ impl Scenario {
         let transitions = self
             .traces
             .iter()
-            .filter_map(|t| if let Trace::Transition { time_ns, from, to, .. } = t { Some((*time_ns, *from, *to)) } else { None })
+            .filter_map(|t| {
+                if let Trace::Transition { time_ns, from, to, .. } = t {
+                    Some((*time_ns, *from, *to))
+                } else {
+                    None
+                }
+            })
             .collect();
         RunOutcome {
             seed: self.cfg.seed,
@@ -648,11 +739,14 @@ impl Scenario {
             max_tissue_speed_mm_s: max_tissue_speed,
             moved_while_stale,
             end_time_ns: now,
+            dropout_started_ns: dropout_started,
         }
     }
 
     fn injector_force(&mut self) -> f64 {
-        let Some((t, _)) = self.controller.active_geometry() else { return 0.0 };
+        let Some((t, _)) = self.controller.active_geometry() else {
+            return 0.0;
+        };
         if !self.needle_attached {
             return 0.0;
         }

@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# The whole test suite, as CI runs it: formatting, lints, the no_std controller built for the
+# embedded target, every unit/property/scenario test, and the guard-teeth suite that disables
+# each guard in turn and shows the property tests catch it.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export CARGO_TERM_COLOR="${CARGO_TERM_COLOR:-never}"
+
+echo "== cargo fmt --check"
+cargo fmt --all -- --check
+
+echo "== cargo clippy (all targets, -D warnings)"
+cargo clippy --workspace --all-targets -- -D warnings
+cargo clippy --workspace --all-targets --features guard-switches -- -D warnings
+
+echo "== controller for thumbv7em-none-eabihf (no_std, no alloc)"
+cargo build -p foramen-controller --target thumbv7em-none-eabihf --release
+
+echo "== the release build carries no guard switches"
+if cargo tree -p foramen -e features --target all 2>/dev/null | grep -q 'guard-switches'; then
+  echo "error: guard-switches is enabled in the default build" >&2
+  exit 1
+fi
+
+echo "== cargo test (workspace)"
+cargo test --workspace
+
+echo "== guard teeth: each guard disabled in turn must be caught"
+cargo test --features guard-switches --test guard_teeth
