@@ -7,10 +7,15 @@
 use std::process::ExitCode;
 use std::time::Instant;
 
+use std::path::{Path, PathBuf};
+
 use clap::{Parser, Subcommand, ValueEnum};
-use foramen_controller::PhaseKind;
 use foramen_controller::kinematics::RobotModel;
-use foramen_sim::{Fault, RegistrationSource, RunOutcome, Scenario, ScenarioConfig};
+use foramen_controller::output::{Command, Trace};
+use foramen_controller::{Controller, Input, PhaseKind};
+use foramen_logs::inspect::{self, ChainBreak};
+use foramen_logs::{Backpressure, LogError, LogMeta, ProcedureLog, Recorder, RecorderOptions};
+use foramen_sim::{Fault, RegistrationSource, RunOutcome, Scenario, ScenarioConfig, StepSink};
 
 /// Fluoroscopy-guided robotic transforaminal lumbar epidural injection.
 #[derive(Parser, Debug)]
@@ -25,6 +30,38 @@ enum Cmd {
     /// Run a simulated procedure (closed loop: controller, simulated UR-10, tracker, injector)
     /// and print its report.
     Simulate(SimulateArgs),
+    /// Replay a procedure log: rebuild the controller from its configuration, feed every logged
+    /// input, and compare every output bit for bit. Exits non-zero on any difference.
+    Replay {
+        /// The log.
+        log: PathBuf,
+    },
+    /// Look at, check or salvage procedure logs.
+    Log {
+        #[command(subcommand)]
+        command: LogCmd,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+enum LogCmd {
+    /// Channels, counts, time span, provenance, phase timeline and every guard event.
+    Inspect {
+        /// The log.
+        log: PathBuf,
+    },
+    /// Check every CRC, every payload and the SHA-256 hash chain; say where it breaks.
+    Verify {
+        /// The log.
+        log: PathBuf,
+    },
+    /// Salvage a truncated or damaged log into a valid, indexed one, reporting what was lost.
+    Recover {
+        /// The damaged log.
+        input: PathBuf,
+        /// Where to write the recovered log.
+        output: PathBuf,
+    },
 }
 
 #[derive(Copy, Clone, Debug, ValueEnum)]
@@ -60,6 +97,15 @@ struct SimulateArgs {
     /// Tracker marker noise, 3D RMS (mm).
     #[arg(long, default_value_t = 0.25)]
     tracker_noise_mm: f64,
+    /// Write the procedure log here (with `--runs N`, one file per seed: `NAME-seedS.mcap`).
+    #[arg(long, default_value = "procedure.mcap")]
+    log: PathBuf,
+    /// Do not write a log.
+    #[arg(long)]
+    no_log: bool,
+    /// Run at most this many times faster than real time (default: as fast as possible).
+    #[arg(long)]
+    pace: Option<f64>,
 }
 
 fn main() -> ExitCode {
@@ -70,6 +116,214 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
         Cmd::Simulate(args) => simulate(&args),
+        Cmd::Replay { log } => replay_cmd(&log),
+        Cmd::Log {
+            command: LogCmd::Inspect { log },
+        } => inspect_cmd(&log),
+        Cmd::Log {
+            command: LogCmd::Verify { log },
+        } => verify_cmd(&log),
+        Cmd::Log {
+            command: LogCmd::Recover { input, output },
+        } => recover_cmd(&input, &output),
+    }
+}
+
+/// Records every step of a simulated procedure on the live path.
+struct LogSink {
+    recorder: Recorder,
+    input_index: u64,
+    error: Option<LogError>,
+}
+
+impl LogSink {
+    fn keep(&mut self, r: Result<(), LogError>) {
+        if let Err(e) = r {
+            if self.error.is_none() {
+                self.error = Some(e);
+            }
+        }
+    }
+}
+
+impl StepSink for LogSink {
+    fn input(&mut self, now: u64, input: &Input) {
+        match self.recorder.record_input(now, input) {
+            Ok(i) => self.input_index = i,
+            Err(e) => self.keep(Err(e)),
+        }
+    }
+    fn outputs(&mut self, now: u64, commands: &[Command], traces: &[Trace], controller: &Controller) {
+        let i = self.input_index;
+        for c in commands {
+            let r = self.recorder.record_command(now, i, c);
+            self.keep(r);
+        }
+        for t in traces {
+            let r = self.recorder.record_trace(now, i, t);
+            self.keep(r);
+        }
+        let r = self.recorder.record_digest(now, i, controller.state_digest());
+        self.keep(r);
+    }
+}
+
+fn git_commit() -> String {
+    option_env!("FORAMEN_GIT_COMMIT").unwrap_or("unknown").to_string()
+}
+
+fn log_path(base: &Path, runs: u32, seed: u64) -> PathBuf {
+    if runs <= 1 {
+        return base.to_path_buf();
+    }
+    let stem = base.file_stem().and_then(|s| s.to_str()).unwrap_or("procedure");
+    base.with_file_name(format!("{stem}-seed{seed}.mcap"))
+}
+
+fn replay_cmd(path: &Path) -> ExitCode {
+    let log = match ProcedureLog::open(path) {
+        Ok(l) => l,
+        Err(e) => {
+            eprintln!("error: {}: {e}", path.display());
+            return ExitCode::FAILURE;
+        }
+    };
+    let start = Instant::now();
+    let report = foramen_logs::replay(&log);
+    let secs = start.elapsed().as_secs_f64();
+    print_replay(&report, secs);
+    let chain = inspect::verify_chain(&log);
+    match &chain {
+        Ok((n, head)) => println!("hash chain: intact over {n} input records, head {head}"),
+        Err(b) => println!("hash chain: BROKEN: {}", describe_break(b)),
+    }
+    if report.is_exact() && chain.is_ok() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    }
+}
+
+fn print_replay(report: &foramen_logs::ReplayReport, secs: f64) {
+    match &report.divergence {
+        None => println!(
+            "replay: BIT-EXACT — {} inputs, {} commands, {} traces, {} state digests identical ({:.3} s, {:.2} M inputs/s)",
+            report.inputs,
+            report.commands,
+            report.traces,
+            report.digests,
+            secs,
+            report.inputs as f64 / secs.max(1e-9) * 1e-6
+        ),
+        Some(d) => {
+            println!(
+                "replay: DIVERGED at input {} (t = {:.6} s), {} record {}",
+                d.input_index,
+                d.log_time as f64 * 1e-9,
+                d.stream,
+                d.position
+            );
+            println!("  expected: {}", d.expected);
+            println!("  got:      {}", d.got);
+            match d.last_matching_digest {
+                Some(i) => println!("  state digests agreed up to input {i}"),
+                None => println!("  no state digest agreed"),
+            }
+        }
+    }
+}
+
+fn describe_break(b: &ChainBreak) -> String {
+    match b {
+        ChainBreak::Checkpoint {
+            checkpoint,
+            after_record,
+            at_record,
+        } => {
+            format!("checkpoint {checkpoint} does not match: input records {after_record}..{at_record} were altered")
+        }
+        ChainBreak::Head { after_record } => {
+            format!("final head does not match: input records after {after_record} were altered")
+        }
+        ChainBreak::MissingHead { proven } => {
+            format!("no final head (truncated or recovered log); {proven} input records proven by checkpoints")
+        }
+    }
+}
+
+fn inspect_cmd(path: &Path) -> ExitCode {
+    match ProcedureLog::open(path) {
+        Ok(log) => {
+            print!("{}", inspect::describe(&log));
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("error: {}: {e}", path.display());
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn verify_cmd(path: &Path) -> ExitCode {
+    let log = match ProcedureLog::open(path) {
+        Ok(l) => l,
+        Err(e) => {
+            eprintln!("error: {}: {e}", path.display());
+            return ExitCode::FAILURE;
+        }
+    };
+    println!(
+        "{}: every CRC and payload valid ({} inputs)",
+        path.display(),
+        log.inputs.len()
+    );
+    match inspect::verify_chain(&log) {
+        Ok((n, head)) => {
+            println!("hash chain: intact over {n} input records, head {head}");
+            ExitCode::SUCCESS
+        }
+        Err(b) => {
+            println!("hash chain: BROKEN: {}", describe_break(&b));
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn recover_cmd(input: &Path, output: &Path) -> ExitCode {
+    let bytes = match std::fs::read(input) {
+        Ok(b) => b,
+        Err(e) => {
+            eprintln!("error: cannot read {}: {e}", input.display());
+            return ExitCode::FAILURE;
+        }
+    };
+    let out = match std::fs::File::create(output) {
+        Ok(f) => std::io::BufWriter::new(f),
+        Err(e) => {
+            eprintln!("error: cannot create {}: {e}", output.display());
+            return ExitCode::FAILURE;
+        }
+    };
+    match foramen_logs::recover::recover(&bytes, out) {
+        Ok(r) => {
+            println!("recovered {} -> {}", input.display(), output.display());
+            for (topic, n) in &r.messages {
+                println!("  {topic:<18} {n:>9} messages kept");
+            }
+            println!("  last log time kept: {:.6} s", r.last_log_time as f64 * 1e-9);
+            println!(
+                "  lost: {} of {} bytes after the last intact record",
+                r.lost_bytes, r.source_bytes
+            );
+            if let Some(why) = &r.stopped_by {
+                println!("  scan stopped by: {why}");
+            }
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("error: {}: {e}", input.display());
+            ExitCode::FAILURE
+        }
     }
 }
 
@@ -81,6 +335,7 @@ fn scenario_config(args: &SimulateArgs, seed: u64) -> ScenarioConfig {
             Robot::Ur10e => RobotModel::Ur10e,
         },
         tracker_noise_mm: args.tracker_noise_mm,
+        pace: args.pace,
         ..ScenarioConfig::default()
     };
     match args.fault {
@@ -104,10 +359,47 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
         let cfg = scenario_config(args, seed);
         tracing::info!(seed, "simulated procedure starting");
         let wall = Instant::now();
-        let mut scenario = Scenario::new(cfg);
+        let mut scenario = Scenario::new(cfg.clone());
+        let path = log_path(&args.log, args.runs, seed);
+        if !args.no_log {
+            let mut meta = LogMeta {
+                software_version: env!("CARGO_PKG_VERSION").to_string(),
+                git_commit: git_commit(),
+                ..LogMeta::default()
+            };
+            meta.seeds.insert("scenario".into(), seed.to_string());
+            meta.devices
+                .insert("robot".into(), format!("simulated {:?}", cfg.robot));
+            meta.devices
+                .insert("tracker".into(), "simulated optical tracker".into());
+            meta.extra.insert("scenario".into(), format!("{cfg:?}"));
+            let plan_json = format!("{:?}", scenario.plan());
+            meta.attachments
+                .push(("plan.txt".into(), "text/plain".into(), plan_json.into_bytes()));
+            let options = RecorderOptions {
+                backpressure: Backpressure::Block,
+                ..RecorderOptions::default()
+            };
+            match Recorder::create(&path, scenario.controller.config(), &meta, options) {
+                Ok(recorder) => {
+                    scenario.sink = Some(Box::new(LogSink {
+                        recorder,
+                        input_index: 0,
+                        error: None,
+                    }))
+                }
+                Err(e) => {
+                    eprintln!("error: cannot create log {}: {e}", path.display());
+                    return ExitCode::FAILURE;
+                }
+            }
+        }
         let outcome = scenario.run();
         let elapsed = wall.elapsed();
         print_report(&outcome, elapsed.as_secs_f64());
+        if let Some(sink) = scenario.sink.take() {
+            all_ok &= finish_log(sink, &path);
+        }
         errors.extend(outcome.targets.iter().map(|t| t.tip_error_mm));
         let expected = if args.fault == Some(FaultArg::BadRegistration) {
             PhaseKind::Hold
@@ -129,6 +421,48 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
         );
     }
     if all_ok { ExitCode::SUCCESS } else { ExitCode::FAILURE }
+}
+
+/// Finishes the recorder, then reads the log back and replays it, printing the verdict.
+fn finish_log(sink: Box<dyn StepSink>, path: &Path) -> bool {
+    let sink: Box<dyn std::any::Any> = sink;
+    let Ok(sink) = sink.downcast::<LogSink>() else {
+        return false;
+    };
+    let LogSink { recorder, error, .. } = *sink;
+    if let Some(e) = error {
+        eprintln!("error: recording failed: {e}");
+        return false;
+    }
+    match recorder.finish() {
+        Ok(summary) => println!(
+            "\nlog: {} ({} inputs, {} commands, {} traces; chain head {})",
+            path.display(),
+            summary.inputs,
+            summary.commands,
+            summary.traces,
+            &summary.chain_head[..16]
+        ),
+        Err(e) => {
+            eprintln!("error: finishing log {}: {e}", path.display());
+            return false;
+        }
+    }
+    let log = match ProcedureLog::open(path) {
+        Ok(l) => l,
+        Err(e) => {
+            eprintln!("error: reading back {}: {e}", path.display());
+            return false;
+        }
+    };
+    let start = Instant::now();
+    let report = foramen_logs::replay(&log);
+    print_replay(&report, start.elapsed().as_secs_f64());
+    let chain = inspect::verify_chain(&log);
+    if let Err(b) = &chain {
+        println!("hash chain: BROKEN: {}", describe_break(b));
+    }
+    report.is_exact() && chain.is_ok()
 }
 
 fn print_report(o: &RunOutcome, wall_s: f64) {

@@ -138,6 +138,21 @@ pub struct Controller {
     disabled: u16,
 }
 
+/// A postcard flavor that hashes the serialised bytes (FNV-1a 64) instead of storing them.
+struct Fnv1a(u64);
+
+impl postcard::ser_flavors::Flavor for Fnv1a {
+    type Output = u64;
+    fn try_push(&mut self, data: u8) -> postcard::Result<()> {
+        self.0 ^= u64::from(data);
+        self.0 = self.0.wrapping_mul(0x0000_0100_0000_01b3);
+        Ok(())
+    }
+    fn finalize(self) -> postcard::Result<u64> {
+        Ok(self.0)
+    }
+}
+
 const fn hazard_slot(h: Hazard) -> usize {
     h as usize
 }
@@ -229,6 +244,66 @@ impl Controller {
     #[must_use]
     pub fn kinematics(&self) -> &Kinematics {
         &self.kin
+    }
+
+    /// A 64-bit digest (FNV-1a over the postcard encoding) of every part of the state that
+    /// determines future behaviour: phase, clock, latest inputs, tip filter, acquisition
+    /// records, permit, active geometry, timers, guard edges and request counters. The
+    /// configuration and plan are constant after loading and are covered by the log's own
+    /// records. Replay compares it step by step to locate the first divergent input.
+    #[must_use]
+    pub fn state_digest(&self) -> u64 {
+        #[derive(Serialize)]
+        struct View<'a> {
+            phase: &'a Phase,
+            now: u64,
+            robot: &'a Option<RobotState>,
+            last_control_ns: Option<u64>,
+            last_qd: &'a [f64; 6],
+            tracker: &'a Option<TrackerFix>,
+            tip_filter: &'a Option<Point<PatientRef>>,
+            injector: &'a Option<InjectorState>,
+            sf_reference: &'a Option<Pose<Tracker, PatientRef>>,
+            marker_in_sf: &'a [Pose<PatientRef, DeviceMarker>],
+            images: &'a [u32],
+            next_request_id: u32,
+            permit: &'a Option<VerifiedRegistration>,
+            geometry: &'a Option<(u8, TargetGeometry)>,
+            next_target: u8,
+            measure_sum: &'a ([f64; 3], [f64; 4]),
+            timers: &'a [Option<u64>; Timer::ALL.len()],
+            guard_last: &'a [Decision; Hazard::ALL.len() + 1],
+            plan_loaded: bool,
+            pending_commands: usize,
+            pending_traces: usize,
+            dropped: u32,
+        }
+        let view = View {
+            phase: &self.phase,
+            now: self.now,
+            robot: &self.robot,
+            last_control_ns: self.last_control_ns,
+            last_qd: &self.last_qd,
+            tracker: &self.tracker,
+            tip_filter: &self.tip_filter,
+            injector: &self.injector,
+            sf_reference: &self.sf_reference,
+            marker_in_sf: &self.marker_in_sf,
+            images: &self.images,
+            next_request_id: self.next_request_id,
+            permit: &self.permit,
+            geometry: &self.geometry,
+            next_target: self.next_target,
+            measure_sum: &self.measure_sum,
+            timers: &self.timers,
+            guard_last: &self.guard_last,
+            plan_loaded: self.plan.is_some(),
+            pending_commands: self.commands.len(),
+            pending_traces: self.traces.len(),
+            dropped: self.dropped,
+        };
+        let hasher = postcard::serialize_with_flavor(&view, Fnv1a(0xcbf2_9ce4_8422_2325));
+        hasher.unwrap_or(0)
     }
 
     /// The next command to execute, in order.
@@ -426,6 +501,14 @@ impl Controller {
             Event::Image(i) => self.on_image(i),
             Event::Registration(r) => self.on_registration(r),
             Event::Operator(o) => self.on_operator(*o),
+        }
+    }
+
+    /// Feeds one recorded input (an event or a timeout) at `now`.
+    pub fn handle(&mut self, now: u64, input: &crate::event::Input) {
+        match input {
+            crate::event::Input::Event(e) => self.handle_event(now, e),
+            crate::event::Input::Timeout => self.handle_timeout(now),
         }
     }
 
@@ -1053,6 +1136,16 @@ impl Controller {
                 }
                 _ => self.reject_input(InputFault::UnexpectedInPhase),
             },
+            Operator::Pause => {
+                if matches!(
+                    self.phase,
+                    Phase::Hold { .. } | Phase::SafeStop { .. } | Phase::Done { .. } | Phase::Idle
+                ) {
+                    self.reject_input(InputFault::UnexpectedInPhase);
+                } else {
+                    self.hold(Hazard::H8EStop, Quantity::EStop, 3, 1.0, 0.0);
+                }
+            }
             Operator::Resume => self.on_resume(),
             Operator::Retract => self.on_retract_request(),
         }

@@ -131,6 +131,8 @@ pub struct RegistrationResult {
 pub enum Operator {
     /// The C-arm is in position for view `k`.
     ConfirmView(u8),
+    /// Pause: zero velocity and Hold (resumable with `Resume`).
+    Pause,
     /// Resume from Hold.
     Resume,
     /// Retract the needle along the line now (from Hold or SafeStop).
@@ -159,4 +161,15 @@ pub enum Event {
     Registration(RegistrationResult),
     /// Operator input.
     Operator(Operator),
+}
+
+/// One controller input as a log records it: `handle_event(now, event)` or
+/// `handle_timeout(now)`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[allow(clippy::large_enum_variant)] // the plan event is large; inputs are handled one at a time
+pub enum Input {
+    /// [`crate::Controller::handle_event`].
+    Event(Event),
+    /// [`crate::Controller::handle_timeout`].
+    Timeout,
 }

@@ -28,6 +28,6 @@ pub mod phase;
 
 pub use config::{ControllerConfig, Plan, PlanTarget};
 pub use controller::{COMMAND_CAPACITY, Controller, TRACE_CAPACITY, Timer};
-pub use event::Event;
+pub use event::{Event, Input};
 pub use output::{Command, Hazard, Trace};
 pub use phase::{Phase, PhaseKind};

@@ -45,7 +45,7 @@ fn reject(check: RegistrationCheck, index: usize, value: f64, threshold: f64) ->
 
 /// The planned line and safety zone of one target, expressed in the patient reference frame
 /// through a verified registration.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct TargetGeometry {
     /// Entry → target line (`SF`).
     pub line: Line<PatientRef>,

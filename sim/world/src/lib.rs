@@ -14,4 +14,4 @@
 
 pub mod world;
 
-pub use world::{Fault, Input, RegistrationSource, RunOutcome, Scenario, ScenarioConfig, TargetOutcome};
+pub use world::{Fault, Input, RegistrationSource, RunOutcome, Scenario, ScenarioConfig, StepSink, TargetOutcome};

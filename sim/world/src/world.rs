@@ -67,6 +67,9 @@ pub struct ScenarioConfig {
     pub faults: Vec<Fault>,
     /// Simulation time limit (ns).
     pub max_time_ns: u64,
+    /// Run at most this many times faster than real time (`None`: as fast as possible). Only
+    /// the pacing of the loop changes, never its inputs.
+    pub pace: Option<f64>,
 }
 
 impl Default for ScenarioConfig {
@@ -83,6 +86,7 @@ impl Default for ScenarioConfig {
             registration: RegistrationSource::Perfect,
             faults: Vec::new(),
             max_time_ns: 600 * S,
+            pace: None,
         }
     }
 }
@@ -166,17 +170,21 @@ pub struct Scenario {
     pub commands: Vec<Command>,
     /// Every trace record, in order.
     pub traces: Vec<Trace>,
+    /// Receives every step as it happens (the procedure recorder, on the live path).
+    pub sink: Option<Box<dyn StepSink>>,
 }
 
-/// One controller input as fed (the unit a log records).
-#[derive(Clone, Debug, PartialEq)]
-#[allow(clippy::large_enum_variant)] // the plan event is large; inputs are stored once
-pub enum Input {
-    /// `handle_event`.
-    Event(Event),
-    /// `handle_timeout`.
-    Timeout,
+/// Observer of every controller step: the procedure recorder implements it. `input` is called
+/// before the controller sees the input (the log records every input before it is handled),
+/// `outputs` right after the step's commands and traces were drained.
+pub trait StepSink: std::any::Any {
+    /// The input about to be handled at `now`.
+    fn input(&mut self, now: u64, input: &Input);
+    /// What it produced; `controller` is the state after the step.
+    fn outputs(&mut self, now: u64, commands: &[Command], traces: &[Trace], controller: &Controller);
 }
+
+pub use foramen_controller::event::Input;
 
 fn rot(axis: Vector3<f64>, angle: f64) -> UnitQuaternion<f64> {
     UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle)
@@ -314,6 +322,7 @@ impl Scenario {
             inputs: Vec::new(),
             commands: Vec::new(),
             traces: Vec::new(),
+            sink: None,
         }
     }
 
@@ -342,11 +351,12 @@ impl Scenario {
     /// Feeds one input to the controller, records it, and executes and records every command
     /// and trace it produces.
     pub fn feed(&mut self, now: u64, input: Input) {
-        match &input {
-            Input::Event(e) => self.controller.handle_event(now, e),
-            Input::Timeout => self.controller.handle_timeout(now),
+        if let Some(sink) = self.sink.as_mut() {
+            sink.input(now, &input);
         }
-        self.inputs.push((now, input));
+        self.controller.handle(now, &input);
+        let first_command = self.commands.len();
+        let first_trace = self.traces.len();
         while let Some(c) = self.controller.poll_command() {
             self.execute(now, &c);
             self.commands.push(c);
@@ -354,6 +364,15 @@ impl Scenario {
         while let Some(t) = self.controller.poll_trace() {
             self.traces.push(t);
         }
+        if let Some(sink) = self.sink.as_mut() {
+            sink.outputs(
+                now,
+                &self.commands[first_command..],
+                &self.traces[first_trace..],
+                &self.controller,
+            );
+        }
+        self.inputs.push((now, input));
     }
 
     fn execute(&mut self, now: u64, c: &Command) {
@@ -579,6 +598,7 @@ impl Scenario {
         let mut moved_while_stale = false;
         let mut hold_since: Option<u64> = None;
         let mut dropout_started = None;
+        let wall_start = std::time::Instant::now();
         loop {
             // The earliest of: robot tick, tracker arrival, injector tick, pending, timeout.
             let tracker_arrival = next_tracker_measure + self.cfg.tracker_latency_ns;
@@ -596,6 +616,12 @@ impl Scenario {
                 self.feed(now, Input::Timeout);
             }
             if next_robot == now {
+                if let Some(pace) = self.cfg.pace {
+                    let due = std::time::Duration::from_secs_f64(now as f64 * 1e-9 / pace.max(1e-6));
+                    if let Some(wait) = due.checked_sub(wall_start.elapsed()) {
+                        std::thread::sleep(wait);
+                    }
+                }
                 let state = self.robot_tick(now);
                 let qd = state.qd;
                 let max_age = self.controller.config().guards.tracker_max_age_ns;
