@@ -17,6 +17,15 @@ use foramen_logs::inspect::{self, ChainBreak};
 use foramen_logs::{Backpressure, LogError, LogMeta, ProcedureLog, Recorder, RecorderOptions};
 use foramen_sim::{Fault, RegistrationSource, RunOutcome, Scenario, ScenarioConfig, StepSink};
 
+/// `println!` that ends quietly when stdout is closed (e.g. piped into `head`) instead of
+/// panicking.
+macro_rules! outln {
+    ($($t:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stdout(), $($t)*);
+    }};
+}
+
 /// Fluoroscopy-guided robotic transforaminal lumbar epidural injection.
 #[derive(Parser, Debug)]
 #[command(name = "foramen", version, about)]
@@ -129,6 +138,9 @@ fn main() -> ExitCode {
     }
 }
 
+/// Inputs between state digests in the log (see [`LogSink::outputs`]).
+const DIGEST_EVERY: u64 = 16;
+
 /// Records every step of a simulated procedure on the live path.
 struct LogSink {
     recorder: Recorder,
@@ -163,8 +175,13 @@ impl StepSink for LogSink {
             let r = self.recorder.record_trace(now, i, t);
             self.keep(r);
         }
-        let r = self.recorder.record_digest(now, i, controller.state_digest());
-        self.keep(r);
+        // The state digest is recorded after every 16th input and after every input that
+        // produced a trace (phase changes, guard decisions): outputs are compared at every
+        // input, and the digest locates a divergence of hidden state to within 16 inputs.
+        if i % DIGEST_EVERY == 0 || !traces.is_empty() {
+            let r = self.recorder.record_digest(now, i, controller.state_digest());
+            self.keep(r);
+        }
     }
 }
 
@@ -194,8 +211,8 @@ fn replay_cmd(path: &Path) -> ExitCode {
     print_replay(&report, secs);
     let chain = inspect::verify_chain(&log);
     match &chain {
-        Ok((n, head)) => println!("hash chain: intact over {n} input records, head {head}"),
-        Err(b) => println!("hash chain: BROKEN: {}", describe_break(b)),
+        Ok((n, head)) => outln!("hash chain: intact over {n} input records, head {head}"),
+        Err(b) => outln!("hash chain: BROKEN: {}", describe_break(b)),
     }
     if report.is_exact() && chain.is_ok() {
         ExitCode::SUCCESS
@@ -206,7 +223,7 @@ fn replay_cmd(path: &Path) -> ExitCode {
 
 fn print_replay(report: &foramen_logs::ReplayReport, secs: f64) {
     match &report.divergence {
-        None => println!(
+        None => outln!(
             "replay: BIT-EXACT — {} inputs, {} commands, {} traces, {} state digests identical ({:.3} s, {:.2} M inputs/s)",
             report.inputs,
             report.commands,
@@ -216,18 +233,18 @@ fn print_replay(report: &foramen_logs::ReplayReport, secs: f64) {
             report.inputs as f64 / secs.max(1e-9) * 1e-6
         ),
         Some(d) => {
-            println!(
+            outln!(
                 "replay: DIVERGED at input {} (t = {:.6} s), {} record {}",
                 d.input_index,
                 d.log_time as f64 * 1e-9,
                 d.stream,
                 d.position
             );
-            println!("  expected: {}", d.expected);
-            println!("  got:      {}", d.got);
+            outln!("  expected: {}", d.expected);
+            outln!("  got:      {}", d.got);
             match d.last_matching_digest {
-                Some(i) => println!("  state digests agreed up to input {i}"),
-                None => println!("  no state digest agreed"),
+                Some(i) => outln!("  state digests agreed up to input {i}"),
+                None => outln!("  no state digest agreed"),
             }
         }
     }
@@ -254,7 +271,9 @@ fn describe_break(b: &ChainBreak) -> String {
 fn inspect_cmd(path: &Path) -> ExitCode {
     match ProcedureLog::open(path) {
         Ok(log) => {
-            print!("{}", inspect::describe(&log));
+            use std::io::Write as _;
+            // A closed pipe (`| head`) ends the output quietly.
+            let _ = std::io::stdout().lock().write_all(inspect::describe(&log).as_bytes());
             ExitCode::SUCCESS
         }
         Err(e) => {
@@ -272,18 +291,18 @@ fn verify_cmd(path: &Path) -> ExitCode {
             return ExitCode::FAILURE;
         }
     };
-    println!(
+    outln!(
         "{}: every CRC and payload valid ({} inputs)",
         path.display(),
         log.inputs.len()
     );
     match inspect::verify_chain(&log) {
         Ok((n, head)) => {
-            println!("hash chain: intact over {n} input records, head {head}");
+            outln!("hash chain: intact over {n} input records, head {head}");
             ExitCode::SUCCESS
         }
         Err(b) => {
-            println!("hash chain: BROKEN: {}", describe_break(&b));
+            outln!("hash chain: BROKEN: {}", describe_break(&b));
             ExitCode::FAILURE
         }
     }
@@ -306,17 +325,18 @@ fn recover_cmd(input: &Path, output: &Path) -> ExitCode {
     };
     match foramen_logs::recover::recover(&bytes, out) {
         Ok(r) => {
-            println!("recovered {} -> {}", input.display(), output.display());
+            outln!("recovered {} -> {}", input.display(), output.display());
             for (topic, n) in &r.messages {
-                println!("  {topic:<18} {n:>9} messages kept");
+                outln!("  {topic:<18} {n:>9} messages kept");
             }
-            println!("  last log time kept: {:.6} s", r.last_log_time as f64 * 1e-9);
-            println!(
+            outln!("  last log time kept: {:.6} s", r.last_log_time as f64 * 1e-9);
+            outln!(
                 "  lost: {} of {} bytes after the last intact record",
-                r.lost_bytes, r.source_bytes
+                r.lost_bytes,
+                r.source_bytes
             );
             if let Some(why) = &r.stopped_by {
-                println!("  scan stopped by: {why}");
+                outln!("  scan stopped by: {why}");
             }
             ExitCode::SUCCESS
         }
@@ -412,7 +432,7 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
         let n = errors.len() as f64;
         let mean = errors.iter().sum::<f64>() / n;
         let max = errors.iter().cloned().fold(0.0, f64::max);
-        println!(
+        outln!(
             "\n{} procedures, {} insertions: tip error {:.3} mm mean, {:.3} mm max",
             args.runs,
             errors.len(),
@@ -435,7 +455,7 @@ fn finish_log(sink: Box<dyn StepSink>, path: &Path) -> bool {
         return false;
     }
     match recorder.finish() {
-        Ok(summary) => println!(
+        Ok(summary) => outln!(
             "\nlog: {} ({} inputs, {} commands, {} traces; chain head {})",
             path.display(),
             summary.inputs,
@@ -460,26 +480,26 @@ fn finish_log(sink: Box<dyn StepSink>, path: &Path) -> bool {
     print_replay(&report, start.elapsed().as_secs_f64());
     let chain = inspect::verify_chain(&log);
     if let Err(b) = &chain {
-        println!("hash chain: BROKEN: {}", describe_break(b));
+        outln!("hash chain: BROKEN: {}", describe_break(b));
     }
     report.is_exact() && chain.is_ok()
 }
 
 fn print_report(o: &RunOutcome, wall_s: f64) {
-    println!("# Foramen simulated procedure (seed {})", o.seed);
-    println!();
-    println!(
+    outln!("# Foramen simulated procedure (seed {})", o.seed);
+    outln!();
+    outln!(
         "final phase: {:?}   simulated time: {:.1} s   controller inputs: {}   wall: {:.2} s",
         o.final_phase,
         o.end_time_ns as f64 * 1e-9,
         o.inputs,
         wall_s
     );
-    println!();
-    println!("| target | tip error (mm) | axis error (deg) | max lateral (mm) | in zone |");
-    println!("|---|---|---|---|---|");
+    outln!();
+    outln!("| target | tip error (mm) | axis error (deg) | max lateral (mm) | in zone |");
+    outln!("|---|---|---|---|---|");
     for t in &o.targets {
-        println!(
+        outln!(
             "| {} | {:.3} | {:.3} | {:.3} | {} |",
             t.target,
             t.tip_error_mm,
@@ -488,8 +508,8 @@ fn print_report(o: &RunOutcome, wall_s: f64) {
             if t.in_zone { "yes" } else { "NO" }
         );
     }
-    println!();
-    println!(
+    outln!();
+    outln!(
         "max true tip speed past the skin: {:.2} mm/s (limit 2.0)",
         o.max_tissue_speed_mm_s
     );
@@ -504,11 +524,11 @@ fn print_report(o: &RunOutcome, wall_s: f64) {
         })
         .collect();
     if stops.is_empty() {
-        println!("guards: none fired");
+        outln!("guards: none fired");
     } else {
-        println!("guards that stopped or rejected:");
+        outln!("guards that stopped or rejected:");
         for (t, h, d, v, th) in stops {
-            println!(
+            outln!(
                 "  t={:.3} s  {:?}  {:?}  value {:.4}  threshold {:.4}",
                 *t as f64 * 1e-9,
                 h,
@@ -528,9 +548,9 @@ fn print_report(o: &RunOutcome, wall_s: f64) {
             )
         })
         .count();
-    println!("limit/warn records: {limits}");
-    println!("phase timeline:");
+    outln!("limit/warn records: {limits}");
+    outln!("phase timeline:");
     for (t, from, to) in &o.transitions {
-        println!("  t={:8.3} s  {:?} -> {:?}", *t as f64 * 1e-9, from, to);
+        outln!("  t={:8.3} s  {:?} -> {:?}", *t as f64 * 1e-9, from, to);
     }
 }

@@ -1909,11 +1909,11 @@ impl Controller {
         dt: f64,
     ) -> Option<[f64; 6]> {
         let m = &self.config.motion;
-        let speed_limit = speed_limit * self.config.guards.model_speed_margin.clamp(0.0, 1.0);
+        let commanded_limit = speed_limit * self.config.guards.model_speed_margin.clamp(0.0, 1.0);
         let mut v = v_ff + (goal - est.position) * m.position_gain;
         let speed = v.norm();
-        if speed > speed_limit {
-            v = v * (speed_limit / speed);
+        if speed > commanded_limit {
+            v = v * (commanded_limit / speed);
         }
         let mut w = est.axis.u.cross(&axis.u) * m.orientation_gain;
         let rate = w.norm();
@@ -1994,7 +1994,9 @@ impl Controller {
             let qv = Vector6::from_column_slice(&qd);
             let tv = j.fixed_rows::<3>(0) * qv;
             let tip_speed = tv.norm();
-            if tip_speed > tip_limit {
+            // A relative tolerance keeps rounding at an exactly-saturated command from being
+            // reported as a limit.
+            if tip_speed > tip_limit * (1.0 + 1e-9) {
                 let sc = tip_limit / tip_speed;
                 for x in &mut qd {
                     *x *= sc;
