@@ -265,9 +265,28 @@ impl Default for DlsParams {
 }
 
 /// The kinematic model of the arm: its DH parameters and the functions evaluated on them.
+///
+/// The half-angle sines and cosines of the constant link twists α are computed once at
+/// construction (they are a pure function of the DH parameters, so serialising only the DH
+/// parameters loses nothing).
 #[derive(Copy, Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(from = "DhParams", into = "DhParams")]
 pub struct Kinematics {
     dh: DhParams,
+    /// `(sin α/2, cos α/2)` per link.
+    alpha_half: [(f64, f64); 6],
+}
+
+impl From<DhParams> for Kinematics {
+    fn from(dh: DhParams) -> Self {
+        Kinematics::new(dh)
+    }
+}
+
+impl From<Kinematics> for DhParams {
+    fn from(k: Kinematics) -> Self {
+        k.dh
+    }
 }
 
 /// The error between two poses of the same frame in the robot base, as a twist (the motion that
@@ -281,10 +300,10 @@ pub fn pose_error<F: Frame>(target: &Pose<RobotBase, F>, current: &Pose<RobotBas
 }
 
 /// The transform of one standard DH link, `Rz(θ) · Tz(d) · Tx(a) · Rx(α)`.
-fn dh_link(theta: f64, d: f64, a: f64, alpha: f64) -> Isometry3<f64> {
-    let (st, ct) = (libm::sin(theta), libm::cos(theta));
+fn dh_link(theta: f64, d: f64, a: f64, (sa, ca): (f64, f64)) -> Isometry3<f64> {
     let (sh, ch) = (libm::sin(0.5 * theta), libm::cos(0.5 * theta));
-    let (sa, ca) = (libm::sin(0.5 * alpha), libm::cos(0.5 * alpha));
+    // Double-angle identities: two transcendental calls per link instead of four.
+    let (st, ct) = (2.0 * sh * ch, (ch - sh) * (ch + sh));
     // Rz(θ)·Rx(α) as a quaternion: (cos θ/2, 0, 0, sin θ/2) ⊗ (cos α/2, sin α/2, 0, 0).
     let rotation = UnitQuaternion::new_unchecked(Quaternion::new(ch * ca, ch * sa, sh * sa, sh * ca));
     Isometry3::from_parts(Translation3::new(a * ct, a * st, d), rotation)
@@ -304,13 +323,17 @@ fn scaled(j: &Matrix6<f64>) -> Matrix6<f64> {
 impl Kinematics {
     /// A model from explicit (e.g. calibrated) DH parameters.
     #[must_use]
-    pub const fn new(dh: DhParams) -> Self {
-        Self { dh }
+    pub fn new(dh: DhParams) -> Self {
+        let mut alpha_half = [(0.0, 1.0); 6];
+        for (h, a) in alpha_half.iter_mut().zip(dh.alpha) {
+            *h = (libm::sin(0.5 * a), libm::cos(0.5 * a));
+        }
+        Self { dh, alpha_half }
     }
 
     /// The nominal model of `model`.
     #[must_use]
-    pub const fn nominal(model: RobotModel) -> Self {
+    pub fn nominal(model: RobotModel) -> Self {
         Self::new(DhParams::nominal(model))
     }
 
@@ -341,7 +364,7 @@ impl Kinematics {
         let dh = &self.dh;
         let mut frames = [Isometry3::identity(); 7];
         for i in 0..6 {
-            let link = dh_link(q[i] + dh.theta_offset[i], dh.d[i], dh.a[i], dh.alpha[i]);
+            let link = dh_link(q[i] + dh.theta_offset[i], dh.d[i], dh.a[i], self.alpha_half[i]);
             let mut next = frames[i] * link;
             next.rotation.renormalize();
             frames[i + 1] = next;
