@@ -150,10 +150,10 @@ struct LogSink {
 
 impl LogSink {
     fn keep(&mut self, r: Result<(), LogError>) {
-        if let Err(e) = r {
-            if self.error.is_none() {
-                self.error = Some(e);
-            }
+        if let Err(e) = r
+            && self.error.is_none()
+        {
+            self.error = Some(e);
         }
     }
 }
@@ -178,7 +178,7 @@ impl StepSink for LogSink {
         // The state digest is recorded after every 16th input and after every input that
         // produced a trace (phase changes, guard decisions): outputs are compared at every
         // input, and the digest locates a divergence of hidden state to within 16 inputs.
-        if i % DIGEST_EVERY == 0 || !traces.is_empty() {
+        if i.is_multiple_of(DIGEST_EVERY) || !traces.is_empty() {
             let r = self.recorder.record_digest(now, i, controller.state_digest());
             self.keep(r);
         }

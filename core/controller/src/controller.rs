@@ -153,6 +153,23 @@ impl postcard::ser_flavors::Flavor for Fnv1a {
     }
 }
 
+/// How restrictive the resume rule after a Hold for `h` is (see [`Phase`]): retract only (H2,
+/// H3) > re-register (H6, H1) > continue (everything else).
+const fn resume_strictness(h: Hazard) -> u8 {
+    match h {
+        Hazard::H2Deviation | Hazard::H3Depth => 3,
+        Hazard::H6PatientMotion => 2,
+        Hazard::H1Registration => 1,
+        Hazard::H4Speed
+        | Hazard::H5Stale
+        | Hazard::H7Force
+        | Hazard::H8EStop
+        | Hazard::H9Plan
+        | Hazard::H10Joint
+        | Hazard::H11Input => 0,
+    }
+}
+
 const fn hazard_slot(h: Hazard) -> usize {
     h as usize
 }
@@ -442,18 +459,31 @@ impl Controller {
         self.guard(hazard, quantity, index, value, threshold, Decision::Hold);
         self.stop(StopCause::Guard(hazard));
         self.push_command(Command::Alarm { hazard, warning: false });
-        if !matches!(
-            self.phase,
-            Phase::Hold { .. } | Phase::SafeStop { .. } | Phase::Done { .. } | Phase::Fault
-        ) {
-            let interrupted = self.interrupted();
-            self.transition(
-                Phase::Hold {
-                    reason: hazard,
-                    interrupted,
-                },
-                Cause::Guard(hazard),
-            );
+        match self.phase {
+            Phase::Hold { reason, interrupted } => {
+                // A second cause while held: keep the one whose resume rule is stricter, so
+                // that e.g. patient motion during a force hold still forces re-registration.
+                if resume_strictness(hazard) > resume_strictness(reason) {
+                    self.transition(
+                        Phase::Hold {
+                            reason: hazard,
+                            interrupted,
+                        },
+                        Cause::Guard(hazard),
+                    );
+                }
+            }
+            Phase::SafeStop { .. } | Phase::Done { .. } | Phase::Fault => {}
+            _ => {
+                let interrupted = self.interrupted();
+                self.transition(
+                    Phase::Hold {
+                        reason: hazard,
+                        interrupted,
+                    },
+                    Cause::Guard(hazard),
+                );
+            }
         }
         self.timers[Timer::Image as usize] = None;
     }
@@ -1252,25 +1282,40 @@ impl Controller {
             }
         };
         let robot_ready = self.robot.as_ref().is_some_and(|r| r.mode == RobotMode::Normal);
-        match (
+        let (Some(target), Some(depth), true) = (
             self.geometry.as_ref().map(|(t, _)| *t),
             self.current_depth(),
             robot_ready,
-        ) {
-            (Some(target), Some(depth), true) => {
-                self.guard_last = [Decision::Pass; Hazard::ALL.len() + 1];
-                self.transition(
-                    Phase::Retract {
-                        target,
-                        depth,
-                        settled: 0,
-                        abort,
-                    },
-                    Cause::Operator,
-                );
-            }
-            _ => self.reject_input(InputFault::UnexpectedInPhase),
+        ) else {
+            self.reject_input(InputFault::UnexpectedInPhase);
+            return;
+        };
+        // Retract along the needle as it actually lies: after patient motion or a deviation the
+        // planned line is no longer where the needle is, and pulling it out sideways toward the
+        // old line would cut tissue. The retract line is re-anchored through the measured tip
+        // along the measured axis, at the same depth.
+        if depth > 0.0
+            && let Some(est) = self.tip_estimate()
+            && let Some((_, g)) = self.geometry.as_mut()
+        {
+            let target_point = est.position;
+            let entry = target_point - est.axis * depth;
+            g.line = foramen_geometry::Line {
+                entry,
+                target: target_point,
+            };
         }
+        let depth = self.current_depth().unwrap_or(depth);
+        self.guard_last = [Decision::Pass; Hazard::ALL.len() + 1];
+        self.transition(
+            Phase::Retract {
+                target,
+                depth,
+                settled: 0,
+                abort,
+            },
+            Cause::Operator,
+        );
     }
 
     // ---- injector ---------------------------------------------------------------------------
@@ -1392,6 +1437,7 @@ impl Controller {
         let watching = matches!(
             self.phase,
             Phase::Acquire { .. }
+                | Phase::Hold { .. }
                 | Phase::Register { .. }
                 | Phase::Approach { .. }
                 | Phase::Insert { .. }
@@ -1403,6 +1449,8 @@ impl Controller {
             let g = &self.config.guards;
             let (lim_mm, lim_rad) = (g.patient_motion_mm, g.patient_motion_rad);
             if self.enabled(Hazard::H6PatientMotion) && (mm > lim_mm || rad > lim_rad) {
+                // The reference is spent: it stays invalid until the next acquisition.
+                self.sf_reference = None;
                 self.permit = None;
                 if mm > lim_mm {
                     self.hold(Hazard::H6PatientMotion, Quantity::PatientMm, 0, mm, lim_mm);
@@ -2002,6 +2050,23 @@ impl Controller {
                     *x *= sc;
                 }
                 limited = Some((Quantity::TipSpeedMmS, 0, tip_speed, tip_limit));
+                // The tip-speed limit wins over smooth deceleration; when both cannot hold in
+                // this cycle (the limit dropped faster than the joints may slow down), stop:
+                // a protective stop is the one motion that need not respect our ramp.
+                for i in 0..6 {
+                    let dv = libm::fabs(qd[i] - self.last_qd[i]);
+                    let allowed = lim.acceleration_max[i] * dt;
+                    if dv > allowed * (1.0 + 1e-9) {
+                        self.hold(
+                            Hazard::H4Speed,
+                            Quantity::JointAccel,
+                            i as u8,
+                            dv / dt,
+                            lim.acceleration_max[i],
+                        );
+                        return None;
+                    }
+                }
             }
         }
         match limited {
