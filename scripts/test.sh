@@ -26,4 +26,4 @@ echo "== cargo test (workspace)"
 cargo test --workspace
 
 echo "== guard teeth: each guard disabled in turn must be caught"
-cargo test --features guard-switches --test guard_teeth
+cargo test --features guard-switches --test guard_teeth --test plan_checks

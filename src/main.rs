@@ -64,6 +64,15 @@ enum LogCmd {
         /// The log.
         log: PathBuf,
     },
+    /// Write a second MCAP with Foxglove well-known schemas (frame tree, planned trajectories
+    /// and zones, needle, X-rays, trace records) to watch a procedure in Foxglove.
+    Export {
+        /// The procedure log.
+        log: PathBuf,
+        /// Output file.
+        #[arg(long)]
+        foxglove: PathBuf,
+    },
     /// Salvage a truncated or damaged log into a valid, indexed one, reporting what was lost.
     Recover {
         /// The damaged log.
@@ -135,6 +144,9 @@ fn main() -> ExitCode {
         Cmd::Log {
             command: LogCmd::Recover { input, output },
         } => recover_cmd(&input, &output),
+        Cmd::Log {
+            command: LogCmd::Export { log, foxglove },
+        } => export_cmd(&log, &foxglove),
     }
 }
 
@@ -303,6 +315,41 @@ fn verify_cmd(path: &Path) -> ExitCode {
         }
         Err(b) => {
             outln!("hash chain: BROKEN: {}", describe_break(&b));
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn export_cmd(path: &Path, out: &Path) -> ExitCode {
+    let log = match ProcedureLog::open(path) {
+        Ok(l) => l,
+        Err(e) => {
+            eprintln!("error: {}: {e}", path.display());
+            return ExitCode::FAILURE;
+        }
+    };
+    let file = match std::fs::File::create(out) {
+        Ok(f) => std::io::BufWriter::new(f),
+        Err(e) => {
+            eprintln!("error: cannot create {}: {e}", out.display());
+            return ExitCode::FAILURE;
+        }
+    };
+    match foramen_logs::foxglove::export_foxglove(&log, file) {
+        Ok(s) => {
+            outln!(
+                "wrote {}: {} transforms, {} static, {} scene updates, {} log records, {} images",
+                out.display(),
+                s.transforms,
+                s.static_transforms,
+                s.scene_updates,
+                s.logs,
+                s.images
+            );
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("error: exporting {}: {e}", path.display());
             ExitCode::FAILURE
         }
     }

@@ -102,7 +102,7 @@ pub fn describe(log: &ProcedureLog) -> String {
         "time span: {:.3} s .. {:.3} s ({:.3} s)",
         first as f64 * 1e-9,
         last as f64 * 1e-9,
-        (last - first) as f64 * 1e-9
+        last.saturating_sub(first) as f64 * 1e-9
     );
     let _ = writeln!(
         s,

@@ -162,6 +162,14 @@ pub fn scan(bytes: &[u8], lenient_end: bool, mut visit: impl FnMut(Record<'_>, u
             }
         }
     }
+    if !lenient_end && fed < bytes.len() {
+        let err = ReadError::Corrupt {
+            offset: fed as u64,
+            channel: last_channel,
+            detail: format!("{} bytes follow the end magic", bytes.len() - fed),
+        };
+        return Err((err, fed as u64));
+    }
     Ok(fed as u64)
 }
 

@@ -21,6 +21,8 @@ pub const PROFILE: &str = "foramen-procedure";
 pub const LOG_VERSION: u32 = 1;
 /// MCAP schema encoding used for the Rust-source schema description.
 pub const SCHEMA_ENCODING: &str = "foramen-rust-source/1";
+/// Name of the one schema record (its data is [`SCHEMA_SOURCE`]).
+pub const SCHEMA_NAME: &str = "foramen.ProcedureLog.v1";
 /// MCAP message encoding of every evidence channel.
 pub const MESSAGE_ENCODING: &str = "postcard";
 

@@ -103,9 +103,12 @@ impl<W: Write + Seek> LogWriter<W> {
         let mut mcap = options.create(w)?;
         let fingerprint = schema::schema_fingerprint();
         let mut channel_ids = [0u16; Channel::ALL.len()];
+        // One schema record describes every channel (the source defines all record types);
+        // each channel names its record type in its metadata.
+        let schema_id = mcap.add_schema(schema::SCHEMA_NAME, SCHEMA_ENCODING, SCHEMA_SOURCE.as_bytes())?;
         for c in Channel::ALL {
-            let schema_id = mcap.add_schema(c.schema_name(), SCHEMA_ENCODING, SCHEMA_SOURCE.as_bytes())?;
             let mut md = BTreeMap::new();
+            md.insert("record_type".to_string(), c.schema_name().to_string());
             md.insert("schema_sha256".to_string(), fingerprint.clone());
             md.insert("log_version".to_string(), LOG_VERSION.to_string());
             channel_ids[slot(c)] = mcap.add_channel(schema_id, c.topic(), MESSAGE_ENCODING, &md)?;

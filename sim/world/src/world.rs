@@ -332,6 +332,11 @@ impl Scenario {
         &self.plan
     }
 
+    /// The plan, to alter before [`Scenario::run`] (tests of plan validation).
+    pub fn plan_mut(&mut self) -> &mut Plan {
+        &mut self.plan
+    }
+
     /// The true tip pose in the patient reference frame (ground truth).
     #[must_use]
     pub fn true_tip_sf(&self) -> Pose<PatientRef, NeedleTip> {
