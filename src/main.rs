@@ -115,6 +115,12 @@ struct SimulateArgs {
     /// Tracker marker noise, 3D RMS (mm).
     #[arg(long, default_value_t = 0.25)]
     tracker_noise_mm: f64,
+    /// Standard deviation of the simulated robot's DH length errors (mm).
+    #[arg(long, default_value_t = 1.0)]
+    dh_error_mm: f64,
+    /// Standard deviation of its DH angle errors (rad).
+    #[arg(long, default_value_t = 0.002)]
+    dh_error_rad: f64,
     /// Write the procedure log here (with `--runs N`, one file per seed: `NAME-seedS.mcap`).
     #[arg(long, default_value = "procedure.mcap")]
     log: PathBuf,
@@ -402,6 +408,8 @@ fn scenario_config(args: &SimulateArgs, seed: u64) -> ScenarioConfig {
             Robot::Ur10e => RobotModel::Ur10e,
         },
         tracker_noise_mm: args.tracker_noise_mm,
+        dh_error_mm: args.dh_error_mm,
+        dh_error_rad: args.dh_error_rad,
         pace: args.pace,
         ..ScenarioConfig::default()
     };

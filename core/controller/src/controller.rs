@@ -17,7 +17,7 @@ use crate::output::{
     TipSetpoint, Trace,
 };
 use crate::permit::{self, TargetGeometry, VerifiedRegistration, VerifyInputs};
-use crate::phase::{AcquireStep, Interrupted, Phase};
+use crate::phase::{AcquireStep, Interrupted, Phase, PhaseKind};
 
 /// Capacity of the command queue. One input produces at most a handful of commands.
 pub const COMMAND_CAPACITY: usize = 16;
@@ -150,6 +150,118 @@ impl postcard::ser_flavors::Flavor for Fnv1a {
     }
     fn finalize(self) -> postcard::Result<u64> {
         Ok(self.0)
+    }
+}
+
+/// The setpoint never runs more than this ahead of the tip estimate along the line (mm).
+const SETPOINT_LEAD_MM: f64 = 1.0;
+
+/// An event without its data, for the routing table.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub enum EventKind {
+    /// [`Event::LoadPlan`].
+    LoadPlan,
+    /// [`Event::Tracker`].
+    Tracker,
+    /// [`Event::Robot`].
+    Robot,
+    /// [`Event::Injector`].
+    Injector,
+    /// [`Event::Image`].
+    Image,
+    /// [`Event::Registration`].
+    Registration,
+    /// [`Operator::ConfirmView`].
+    ConfirmView,
+    /// [`Operator::Pause`].
+    Pause,
+    /// [`Operator::Resume`].
+    Resume,
+    /// [`Operator::Retract`].
+    Retract,
+    /// [`Operator::Abort`].
+    Abort,
+    /// [`Operator::EStop`].
+    EStop,
+}
+
+impl EventKind {
+    /// The kind of `e`.
+    #[must_use]
+    pub fn of(e: &Event) -> Self {
+        match e {
+            Event::LoadPlan(_) => EventKind::LoadPlan,
+            Event::Tracker(_) => EventKind::Tracker,
+            Event::Robot(_) => EventKind::Robot,
+            Event::Injector(_) => EventKind::Injector,
+            Event::Image(_) => EventKind::Image,
+            Event::Registration(_) => EventKind::Registration,
+            Event::Operator(Operator::ConfirmView(_)) => EventKind::ConfirmView,
+            Event::Operator(Operator::Pause) => EventKind::Pause,
+            Event::Operator(Operator::Resume) => EventKind::Resume,
+            Event::Operator(Operator::Retract) => EventKind::Retract,
+            Event::Operator(Operator::Abort) => EventKind::Abort,
+            Event::Operator(Operator::EStop) => EventKind::EStop,
+        }
+    }
+}
+
+/// What the controller does with an event in a phase.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub enum Route {
+    /// Pass it to its handler (which may still reject it on its content, e.g. a wrong id).
+    Handle,
+    /// Reject it (H11 `UnexpectedInPhase`, recorded).
+    Reject,
+    /// Drop it silently (device data after a Fault: recording each would flood the log).
+    Ignore,
+}
+
+/// The controller's routing table: every (phase, event) pair, written out with no wildcard
+/// so that adding a phase or an event forces a reviewed decision for each pair.
+///
+/// Device data (tracker, robot, injector) is handled in every phase but Fault: guards and
+/// watchdogs must see it whatever the procedure is doing. Abort and EStop are handled in every
+/// phase but Fault (H8). Everything else is accepted only where the workflow expects it.
+#[must_use]
+pub const fn route(phase: PhaseKind, event: EventKind) -> Route {
+    use EventKind as E;
+    use PhaseKind as P;
+    use Route::{Handle as H, Ignore as I, Reject as R};
+    match phase {
+        P::Fault => match event {
+            E::Tracker | E::Robot | E::Injector => I,
+            E::LoadPlan | E::Image | E::Registration | E::ConfirmView | E::Pause | E::Resume | E::Retract => R,
+            E::Abort | E::EStop => I,
+        },
+        P::Idle => match event {
+            E::LoadPlan | E::Tracker | E::Robot | E::Injector | E::Abort | E::EStop => H,
+            E::Image | E::Registration | E::ConfirmView | E::Pause | E::Resume | E::Retract => R,
+        },
+        P::Acquire => match event {
+            E::Tracker | E::Robot | E::Injector | E::Image | E::ConfirmView | E::Pause | E::Abort | E::EStop => H,
+            E::LoadPlan | E::Registration | E::Resume | E::Retract => R,
+        },
+        P::Register => match event {
+            E::Tracker | E::Robot | E::Injector | E::Registration | E::Abort | E::EStop => H,
+            E::LoadPlan | E::Image | E::ConfirmView | E::Pause | E::Resume | E::Retract => R,
+        },
+        P::Approach | P::Insert | P::Detach | P::Retract => match event {
+            E::Tracker | E::Robot | E::Injector | E::Pause | E::Abort | E::EStop => H,
+            E::LoadPlan | E::Image | E::Registration | E::ConfirmView | E::Resume | E::Retract => R,
+        },
+        P::Hold => match event {
+            E::Tracker | E::Robot | E::Injector | E::Resume | E::Retract | E::Abort | E::EStop => H,
+            E::LoadPlan | E::Image | E::Registration | E::ConfirmView | E::Pause => R,
+        },
+        P::SafeStop => match event {
+            E::Tracker | E::Robot | E::Injector | E::Retract | E::Abort | E::EStop => H,
+            E::LoadPlan | E::Image | E::Registration | E::ConfirmView | E::Pause | E::Resume => R,
+        },
+        P::Done => match event {
+            E::Tracker | E::Robot | E::Injector | E::Abort | E::EStop => H,
+            E::LoadPlan | E::Image | E::Registration | E::ConfirmView | E::Pause | E::Resume | E::Retract => R,
+        },
     }
 }
 
@@ -520,8 +632,13 @@ impl Controller {
             return;
         }
         self.now = now;
-        if self.phase == Phase::Fault {
-            return;
+        match route(self.phase.kind(), EventKind::of(event)) {
+            Route::Handle => {}
+            Route::Ignore => return,
+            Route::Reject => {
+                self.reject_input(InputFault::UnexpectedInPhase);
+                return;
+            }
         }
         match event {
             Event::LoadPlan(plan) => self.on_load_plan(plan),
@@ -1781,12 +1898,14 @@ impl Controller {
         let m = &self.config.motion;
         let len = line.length();
         let est_depth = line.depth_of(&est.position);
-        let speed = if depth >= len - self.config.guards.final_zone_mm {
+        let lead = SETPOINT_LEAD_MM;
+        // Slow to the final speed `lead` before the final zone, so that the tip is already slow
+        // when the H4 limit drops (the limit follows the deeper of setpoint and estimate).
+        let speed = if depth + lead >= len - self.config.guards.final_zone_mm {
             m.final_speed_mm_s
         } else {
             m.insert_speed_mm_s
         };
-        let lead = 1.0;
         let advanced = (depth + speed * dt).min(len);
         // H3: the setpoint never passes the target, and never runs more than `lead` ahead of the
         // tip.
@@ -1860,7 +1979,7 @@ impl Controller {
         } else {
             m.free_speed_mm_s.min(m.retract_speed_mm_s * 5.0)
         };
-        let lead = 1.0;
+        let lead = SETPOINT_LEAD_MM;
         let backed = (depth - speed * dt).max(-standoff);
         let new_depth = if backed >= est_depth - lead { backed } else { depth };
         let start = line.point_at(-standoff);
@@ -1900,7 +2019,9 @@ impl Controller {
         } else {
             Vector::zeros()
         };
-        let limit = self.tissue_limit(new_depth.max(est_depth), len + self.config.guards.final_zone_mm + 1.0);
+        // Backing out, the limit follows the setpoint (the tip is at most `lead` deeper): it only
+        // rises as the needle comes out, so estimate noise at the skin cannot make it drop.
+        let limit = self.tissue_limit(new_depth + lead, len + self.config.guards.final_zone_mm + 1.0);
         let setpoint = TipSetpoint {
             target,
             position: setpoint_pos,

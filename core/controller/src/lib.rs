@@ -27,7 +27,7 @@ pub mod permit;
 pub mod phase;
 
 pub use config::{ControllerConfig, Plan, PlanTarget};
-pub use controller::{COMMAND_CAPACITY, Controller, TRACE_CAPACITY, Timer};
+pub use controller::{COMMAND_CAPACITY, Controller, EventKind, Route, TRACE_CAPACITY, Timer, route};
 pub use event::{Event, Input};
 pub use output::{Command, Hazard, Trace};
 pub use phase::{Phase, PhaseKind};
