@@ -230,9 +230,10 @@ fn replay_cmd(path: &Path) -> ExitCode {
     let chain = inspect::verify_chain(&log);
     match &chain {
         Ok((n, head)) => outln!("hash chain: intact over {n} input records, head {head}"),
-        Err(b) => outln!("hash chain: BROKEN: {}", describe_break(b)),
+        Err(b) => outln!("hash chain: {}", describe_break(b)),
     }
-    if report.is_exact() && chain.is_ok() {
+    let chain_ok = matches!(chain, Ok(_) | Err(ChainBreak::MissingHead { .. }));
+    if report.is_exact() && chain_ok {
         ExitCode::SUCCESS
     } else {
         ExitCode::FAILURE
@@ -275,13 +276,17 @@ fn describe_break(b: &ChainBreak) -> String {
             after_record,
             at_record,
         } => {
-            format!("checkpoint {checkpoint} does not match: input records {after_record}..{at_record} were altered")
+            format!(
+                "BROKEN: checkpoint {checkpoint} does not match: input records {after_record}..{at_record} were altered"
+            )
         }
         ChainBreak::Head { after_record } => {
-            format!("final head does not match: input records after {after_record} were altered")
+            format!("BROKEN: final head does not match: input records after {after_record} were altered")
         }
         ChainBreak::MissingHead { proven } => {
-            format!("no final head (truncated or recovered log); {proven} input records proven by checkpoints")
+            format!(
+                "INCOMPLETE: no final head (truncated or recovered log); {proven} input records proven by checkpoints"
+            )
         }
     }
 }
@@ -320,8 +325,13 @@ fn verify_cmd(path: &Path) -> ExitCode {
             ExitCode::SUCCESS
         }
         Err(b) => {
-            outln!("hash chain: BROKEN: {}", describe_break(&b));
-            ExitCode::FAILURE
+            outln!("hash chain: {}", describe_break(&b));
+            // 2: incomplete (truncated or recovered), 1: altered.
+            if matches!(b, ChainBreak::MissingHead { .. }) {
+                ExitCode::from(2)
+            } else {
+                ExitCode::FAILURE
+            }
         }
     }
 }
@@ -447,7 +457,18 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
                 .insert("robot".into(), format!("simulated {:?}", cfg.robot));
             meta.devices
                 .insert("tracker".into(), "simulated optical tracker".into());
-            meta.extra.insert("scenario".into(), format!("{cfg:?}"));
+            // Pacing changes only the wall-clock speed, never an input: leave it out so that a
+            // paced and an unpaced run of one seed give identical files.
+            meta.extra.insert(
+                "scenario".into(),
+                format!(
+                    "{:?}",
+                    ScenarioConfig {
+                        pace: None,
+                        ..cfg.clone()
+                    }
+                ),
+            );
             let plan_json = format!("{:?}", scenario.plan());
             meta.attachments
                 .push(("plan.txt".into(), "text/plain".into(), plan_json.into_bytes()));
@@ -535,7 +556,7 @@ fn finish_log(sink: Box<dyn StepSink>, path: &Path) -> bool {
     print_replay(&report, start.elapsed().as_secs_f64());
     let chain = inspect::verify_chain(&log);
     if let Err(b) = &chain {
-        outln!("hash chain: BROKEN: {}", describe_break(b));
+        outln!("hash chain: {}", describe_break(b));
     }
     report.is_exact() && chain.is_ok()
 }

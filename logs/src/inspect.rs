@@ -51,13 +51,16 @@ pub fn verify_chain(log: &ProcedureLog) -> Result<(u64, String), ChainBreak> {
                         at_record: chain.count(),
                     });
                 }
-                None => {
+                // No checkpoint where one is due. In a complete file (it has its final head) a
+                // checkpoint was removed; in an incomplete one it was lost with the open chunk.
+                None if log.metadata.contains_key("foramen.chain") => {
                     return Err(ChainBreak::Checkpoint {
                         checkpoint: (chain.count() / CHECKPOINT_EVERY) as usize - 1,
                         after_record: proven,
                         at_record: chain.count(),
                     });
                 }
+                None => {}
             }
         }
     }

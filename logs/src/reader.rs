@@ -124,10 +124,15 @@ pub fn scan(bytes: &[u8], lenient_end: bool, mut visit: impl FnMut(Record<'_>, u
                 let n = n.min(bytes.len() - fed);
                 if n == 0 {
                     // The reader wants more and there is none: truncated.
+                    let detail = if last_good == fed as u64 {
+                        "file ends after a complete record, before its summary and footer (truncated)"
+                    } else {
+                        "file ends in the middle of a record (truncated)"
+                    };
                     let err = ReadError::Corrupt {
                         offset: fed as u64,
                         channel: last_channel,
-                        detail: "file ends in the middle of a record".into(),
+                        detail: detail.into(),
                     };
                     return Err((err, last_good));
                 }

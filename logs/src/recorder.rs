@@ -212,33 +212,37 @@ fn writer_loop<W: Write + Seek>(
     options: RecorderOptions,
 ) -> Result<LogSummary, LogError> {
     let mut last_flush = 0u64;
-    for msg in rx {
-        let now = match msg {
-            Msg::Input(now, rec) => {
-                w.input_record(now, &rec)?;
-                now
+    let mut dirty = false;
+    loop {
+        // A quiet queue still gets its open chunk onto the disk: flush after 100 ms of wall
+        // time without records (the recorder's own clock; nothing replayed depends on it).
+        let msg = match rx.recv_timeout(std::time::Duration::from_millis(100)) {
+            Ok(m) => m,
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+                if dirty {
+                    w.flush()?;
+                    dirty = false;
+                }
+                continue;
             }
-            Msg::Image(now, img) => {
-                w.image(now, &img)?;
-                now
-            }
-            Msg::Command(now, i, c) => {
-                w.command(now, i, &c)?;
-                now
-            }
-            Msg::Trace(now, i, t) => {
-                w.trace(now, i, &t)?;
-                now
-            }
-            Msg::Digest(now, i, d) => {
-                w.digest(now, i, d)?;
-                now
-            }
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
         };
-        if now.saturating_sub(last_flush) >= options.flush_every_ns {
+        // Chunks end on whole steps: the periodic flush happens *before* an input, never
+        // between an input and its outputs.
+        if let Msg::Input(now, _) = &msg
+            && now.saturating_sub(last_flush) >= options.flush_every_ns
+        {
             w.flush()?;
-            last_flush = now;
+            last_flush = *now;
         }
+        match msg {
+            Msg::Input(now, rec) => w.input_record(now, &rec)?,
+            Msg::Image(now, img) => w.image(now, &img)?,
+            Msg::Command(now, i, c) => w.command(now, i, &c)?,
+            Msg::Trace(now, i, t) => w.trace(now, i, &t)?,
+            Msg::Digest(now, i, d) => w.digest(now, i, d)?,
+        }
+        dirty = true;
     }
     let (summary, mut out) = w.finish()?;
     out.flush()?;
