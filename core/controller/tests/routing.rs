@@ -36,9 +36,21 @@ fn abort_and_estop_are_handled_in_every_live_phase() {
 #[test]
 fn a_plan_is_loaded_only_in_idle_and_results_only_where_awaited() {
     for p in PHASES {
-        assert_eq!(route(p, EventKind::LoadPlan) == Route::Handle, p == PhaseKind::Idle, "{p:?}");
-        assert_eq!(route(p, EventKind::Registration) == Route::Handle, p == PhaseKind::Register, "{p:?}");
-        assert_eq!(route(p, EventKind::Image) == Route::Handle, p == PhaseKind::Acquire, "{p:?}");
+        assert_eq!(
+            route(p, EventKind::LoadPlan) == Route::Handle,
+            p == PhaseKind::Idle,
+            "{p:?}"
+        );
+        assert_eq!(
+            route(p, EventKind::Registration) == Route::Handle,
+            p == PhaseKind::Register,
+            "{p:?}"
+        );
+        assert_eq!(
+            route(p, EventKind::Image) == Route::Handle,
+            p == PhaseKind::Acquire,
+            "{p:?}"
+        );
         let resumable = route(p, EventKind::Resume) == Route::Handle;
         assert_eq!(resumable, p == PhaseKind::Hold, "{p:?}");
     }
