@@ -216,34 +216,45 @@ fn log_path(base: &Path, runs: u32, seed: u64) -> PathBuf {
 }
 
 fn replay_cmd(path: &Path) -> ExitCode {
-    let log = match ProcedureLog::open(path) {
-        Ok(l) => l,
-        Err(e) => {
-            eprintln!("error: {}: {e}", path.display());
-            return ExitCode::FAILURE;
-        }
-    };
-    let start = Instant::now();
-    let report = foramen_logs::replay(&log);
-    let secs = start.elapsed().as_secs_f64();
-    print_replay(&report, secs);
-    let chain = inspect::verify_chain(&log);
-    match &chain {
-        Ok((n, head)) => outln!("hash chain: intact over {n} input records, head {head}"),
-        Err(b) => outln!("hash chain: {}", describe_break(b)),
-    }
-    let chain_ok = matches!(chain, Ok(_) | Err(ChainBreak::MissingHead { .. }));
-    if report.is_exact() && chain_ok {
+    if stream_replay(path) {
         ExitCode::SUCCESS
     } else {
         ExitCode::FAILURE
     }
 }
 
+/// Reads, verifies and replays a log in one streaming pass and prints the verdict; true when
+/// the replay is bit-exact and the hash chain is intact (or only incomplete, as after recovery).
+fn stream_replay(path: &Path) -> bool {
+    let start = Instant::now();
+    let bytes = match std::fs::read(path) {
+        Ok(b) => b,
+        Err(e) => {
+            eprintln!("error: cannot read {}: {e}", path.display());
+            return false;
+        }
+    };
+    let verdict = match foramen_logs::replay_stream(&bytes) {
+        Ok(v) => v,
+        Err(e) => {
+            eprintln!("error: {}: {e}", path.display());
+            return false;
+        }
+    };
+    let secs = start.elapsed().as_secs_f64();
+    print_replay(&verdict.replay, secs);
+    match &verdict.chain {
+        Ok((n, head)) => outln!("hash chain: intact over {n} input records, head {head}"),
+        Err(b) => outln!("hash chain: {}", describe_break(b)),
+    }
+    let chain_ok = matches!(verdict.chain, Ok(_) | Err(ChainBreak::MissingHead { .. }));
+    verdict.replay.is_exact() && chain_ok
+}
+
 fn print_replay(report: &foramen_logs::ReplayReport, secs: f64) {
     match &report.divergence {
         None => outln!(
-            "replay: BIT-EXACT — {} inputs, {} commands, {} traces, {} state digests identical ({:.3} s, {:.2} M inputs/s)",
+            "replay: BIT-EXACT — {} inputs, {} commands, {} traces, {} state digests identical (read, verify and replay in {:.3} s: {:.2} M inputs/s)",
             report.inputs,
             report.commands,
             report.traces,
@@ -544,21 +555,7 @@ fn finish_log(sink: Box<dyn StepSink>, path: &Path) -> bool {
             return false;
         }
     }
-    let log = match ProcedureLog::open(path) {
-        Ok(l) => l,
-        Err(e) => {
-            eprintln!("error: reading back {}: {e}", path.display());
-            return false;
-        }
-    };
-    let start = Instant::now();
-    let report = foramen_logs::replay(&log);
-    print_replay(&report, start.elapsed().as_secs_f64());
-    let chain = inspect::verify_chain(&log);
-    if let Err(b) = &chain {
-        outln!("hash chain: {}", describe_break(b));
-    }
-    report.is_exact() && chain.is_ok()
+    stream_replay(path)
 }
 
 fn print_report(o: &RunOutcome, wall_s: f64) {

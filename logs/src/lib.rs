@@ -21,9 +21,11 @@ pub mod recorder;
 pub mod recover;
 pub mod replay;
 pub mod schema;
+pub mod stream;
 pub mod writer;
 
 pub use reader::{ProcedureLog, ReadError};
 pub use recorder::{Backpressure, FsyncPolicy, Recorder, RecorderOptions};
 pub use replay::{ReplayReport, replay};
+pub use stream::{StreamVerdict, replay_stream};
 pub use writer::{LogError, LogMeta, LogSummary, LogWriter};
