@@ -16,7 +16,9 @@
 //!   `finish` (thread start, queue, writer thread, file writes, and with `EveryFlush` one
 //!   `sync_data` per 100 ms of procedure time). A slice, because `EveryFlush` is fsync-bound.
 //! * `replay/from_bytes` (read + chunk CRCs + canonical decode), `replay/replay` (pre-decoded
-//!   log) and `replay/from_bytes_and_replay`, per input.
+//!   log), `replay/from_bytes_and_replay`, and `replay/stream` (what `foramen replay` runs: one
+//!   streaming pass that reads, checks CRCs, decodes canonically, verifies the hash chain and
+//!   replays), per input.
 //!
 //! A custom pass (printed to stdout) gives one line each for recording, replay end to end and
 //! replay alone, then breaks the replay time down: MCAP scan with CRCs only, payload decoding
@@ -255,6 +257,11 @@ fn bench_replay(c: &mut Criterion, p: &Procedure) {
             let log = ProcedureLog::from_bytes(black_box(&p.bytes)).expect("reads");
             black_box(foramen_logs::replay(&log))
         });
+    });
+    // What `foramen replay` runs: read, CRCs, canonical decode, hash chain and replay in one
+    // streaming pass.
+    group.bench_function("stream", |b| {
+        b.iter(|| black_box(foramen_logs::replay_stream(black_box(&p.bytes)).expect("reads")));
     });
     group.finish();
 }
