@@ -47,4 +47,6 @@ frames! {
     Ct => "CT";
     /// One vertebra's reference frame, at its centroid (the level travels with the value).
     Vertebra => "V";
+    /// Continuous voxel-index coordinates of a volume (`(i, j, k)`, voxel centres at integers).
+    Voxel => "Voxel";
 }

@@ -23,7 +23,7 @@ pub mod units;
 pub mod zone;
 
 pub use frame::{
-    Carm, CarmView, Ct, Device, DeviceMarker, Flange, Frame, NeedleTip, PatientRef, RobotBase, Tracker, Vertebra,
+    Carm, CarmView, Ct, Device, DeviceMarker, Flange, Frame, NeedleTip, PatientRef, RobotBase, Tracker, Vertebra, Voxel,
 };
 pub use line::Line;
 pub use point::{Direction, Point, Vector};

@@ -1,0 +1,1 @@
+//! cmaes (in progress)
