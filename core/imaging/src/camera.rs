@@ -74,7 +74,7 @@ impl CarmGeometry {
     #[must_use]
     pub fn project(&self, p: &Point<Carm>) -> Option<[f64; 2]> {
         let c = p.coords;
-        if !(c.z > 0.0) {
+        if c.z.is_nan() || c.z <= 0.0 {
             return None;
         }
         let f = self.sdd_mm / (c.z * self.pixel_mm);
