@@ -18,9 +18,9 @@ wheel_glob="diffdrr-$version-*.whl"
 
 # SHA-256 of the three data files, recorded after the first successful download.
 declare -A sha=(
-  [cxr.nii.gz]="@CXR@"
-  [mask.nii.gz]="@MASK@"
-  [structures.csv]="@STRUCT@"
+  [cxr.nii.gz]="b1c29dfa53ea82a1a1588eeeffdef9da0440d5f8a478879f646206b9ba4a325c"
+  [mask.nii.gz]="97653aebd82b5771be3130d9932ae068bf8f5a6e37c1b7c4518b7eb867222b3d"
+  [structures.csv]="47991ddd8b2bbcce5282039d45f7752288d876192e989f3ca584e168f70b0e7f"
 )
 
 die() {
@@ -82,7 +82,7 @@ if verify; then
 else
   rc=$?
   if [[ $rc -eq 2 ]]; then
-    die "the example CT in $wheel changed upstream (SHA-256 mismatch above); check it and update the pins in $0"
+    die "the example CT in $wheel changed upstream (SHA-256 mismatch above); check it and update the pins in $0 (or delete $wheel to download it again)"
   fi
   die "the example CT is incomplete in $out"
 fi

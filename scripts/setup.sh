@@ -5,4 +5,5 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 rustup component add rustfmt clippy >/dev/null
 rustup target add thumbv7em-none-eabihf >/dev/null
+./scripts/fetch-ct.sh >/dev/null
 echo "setup: rustfmt, clippy and thumbv7em-none-eabihf are installed"
