@@ -2027,7 +2027,9 @@ impl Controller {
             position: setpoint_pos,
             depth_mm: new_depth,
         };
-        self.retract_line_motion(s, est, setpoint_pos, line.direction(), v_ff, limit, dt)
+        // Backing out needs no permit (it moves away from the patient, e.g. after patient motion
+        // invalidated the registration), so it calls the motion law directly.
+        self.cartesian_motion(s, est, setpoint_pos, line.direction(), v_ff, limit, dt)
             .map(|qd| Motion::Move(qd, Some(setpoint)))
             .or(Some(Motion::Hold))
     }
@@ -2037,22 +2039,6 @@ impl Controller {
     fn line_motion(
         &mut self,
         _permit: &VerifiedRegistration,
-        s: &RobotState,
-        est: &TipEstimate,
-        goal: Point<PatientRef>,
-        axis: Direction<PatientRef>,
-        v_ff: Vector<PatientRef>,
-        speed_limit: f64,
-        dt: f64,
-    ) -> Option<[f64; 6]> {
-        self.cartesian_motion(s, est, goal, axis, v_ff, speed_limit, dt)
-    }
-
-    /// Motion back out along the line: allowed without a fresh permit (it moves away from the
-    /// patient), e.g. after patient motion invalidated the registration.
-    #[allow(clippy::too_many_arguments)]
-    fn retract_line_motion(
-        &mut self,
         s: &RobotState,
         est: &TipEstimate,
         goal: Point<PatientRef>,
