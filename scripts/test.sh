@@ -5,6 +5,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export CARGO_TERM_COLOR="${CARGO_TERM_COLOR:-never}"
+# Property tests run from a fixed seed here, so that CI is reproducible: a failure is a
+# regression, never luck. Explore new cases with e.g. `PROPTEST_RNG_SEED=$RANDOM ./scripts/test.sh`
+# (failures are persisted under proptest-regressions/ and replayed first on every run).
+export PROPTEST_RNG_SEED="${PROPTEST_RNG_SEED:-20261213}"
 
 echo "== cargo fmt --check"
 cargo fmt --all -- --check

@@ -807,7 +807,11 @@ impl World {
                     if nan {
                         p.translation[1] = f64::NAN;
                     } else {
-                        p.rotation_wxyz[0] *= 1.2;
+                        // Scale the whole quaternion (norm 1.2): scaling only w would leave a
+                        // near-180° rotation (w ≈ 0) unit within tolerance, i.e. valid.
+                        for c in &mut p.rotation_wxyz {
+                            *c *= 1.2;
+                        }
                     }
                 };
                 match kind {
@@ -821,7 +825,9 @@ impl World {
                         if *kind == BadFrame::NanPatient {
                             p.rotation_wxyz[2] = f64::NAN;
                         } else {
-                            p.rotation_wxyz[0] *= 1.2;
+                            for c in &mut p.rotation_wxyz {
+                                *c *= 1.2;
+                            }
                         }
                         s.patient_marker = Some(p);
                     }
