@@ -221,6 +221,9 @@ struct Model {
     /// Measurement time after which a tracker frame shows the latest unverified patient motion.
     moved_at: Option<u64>,
     move_seen: bool,
+    /// Net patient displacement since the controller's reference was last renewed (mm, robot
+    /// base). Moves that cancel before any tracker frame sees them are no motion at all.
+    patient_offset: [f64; 3],
     estopped: bool,
     expect_stop: Option<&'static str>,
     prev_qd: [f64; 6],
@@ -345,6 +348,7 @@ impl World {
                 ever_verified: false,
                 moved_at: None,
                 move_seen: false,
+                patient_offset: [0.0; 3],
                 estopped: false,
                 expect_stop: None,
                 prev_qd: [0.0; 6],
@@ -594,6 +598,7 @@ impl World {
                     m.ever_verified = true;
                     m.moved_at = None;
                     m.move_seen = false;
+                    m.patient_offset = [0.0; 3];
                 }
                 Trace::RegistrationRejected { .. } => m.verified = false,
                 Trace::InputRejected { .. } => rejected = true,
@@ -899,8 +904,19 @@ impl World {
                 let v = Vector3::new(d[0], d[1], d[2]);
                 let v = v / v.norm() * *mm;
                 self.sc.move_patient(v);
-                if self.model.moved_at.is_none() {
-                    self.model.moved_at = Some(self.next_meas.saturating_sub(self.tracker_period) + 1);
+                let o = &mut self.model.patient_offset;
+                for (a, b) in o.iter_mut().zip([v.x, v.y, v.z]) {
+                    *a += b;
+                }
+                let net = Vector3::new(o[0], o[1], o[2]).norm();
+                // Beyond the H6 limit (1.5 mm) with a margin for the tracker noise: the controller
+                // must notice. Back within it before any frame saw it: nothing happened.
+                if net > 2.0 {
+                    if self.model.moved_at.is_none() {
+                        self.model.moved_at = Some(self.next_meas.saturating_sub(self.tracker_period) + 1);
+                    }
+                } else if net < 1.0 && !self.model.move_seen {
+                    self.model.moved_at = None;
                 }
             }
             Op::MarkerBias(d, mm) => {
