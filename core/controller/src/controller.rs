@@ -750,23 +750,8 @@ impl Controller {
 
     // ---- plan --------------------------------------------------------------------------------
 
+    /// Idle only: [`route`] rejects a plan in every other phase.
     fn on_load_plan(&mut self, plan: &Plan) {
-        match self.phase {
-            Phase::Idle => {}
-            Phase::Acquire { .. }
-            | Phase::Register { .. }
-            | Phase::Approach { .. }
-            | Phase::Insert { .. }
-            | Phase::Detach { .. }
-            | Phase::Retract { .. }
-            | Phase::Hold { .. }
-            | Phase::SafeStop { .. }
-            | Phase::Done { .. }
-            | Phase::Fault => {
-                self.reject_input(InputFault::UnexpectedInPhase);
-                return;
-            }
-        }
         if let Err((target, check, value, threshold)) = self.validate(plan) {
             self.guard(
                 Hazard::H9Plan,
