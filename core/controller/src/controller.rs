@@ -523,6 +523,16 @@ impl Controller {
         });
     }
 
+    /// H11: a device reading must be newer than the previous one from the same device;
+    /// otherwise it is rejected (recorded) and this returns true.
+    fn reject_if_stale(&mut self, previous_ns: Option<u64>, time_ns: u64) -> bool {
+        let stale = previous_ns.is_some_and(|p| time_ns <= p) && self.enabled(Hazard::H11Input);
+        if stale {
+            self.reject_input(InputFault::StaleTimestamp);
+        }
+        stale
+    }
+
     fn reject_input(&mut self, fault: InputFault) {
         let now = self.now;
         self.guard(
@@ -1427,11 +1437,7 @@ impl Controller {
             self.reject_input(InputFault::NonFinite);
             return;
         }
-        if let Some(prev) = &self.injector
-            && s.time_ns <= prev.time_ns
-            && self.enabled(Hazard::H11Input)
-        {
-            self.reject_input(InputFault::StaleTimestamp);
+        if self.reject_if_stale(self.injector.as_ref().map(|p| p.time_ns), s.time_ns) {
             return;
         }
         let prev = self.injector.replace(s.clone());
@@ -1491,11 +1497,7 @@ impl Controller {
                 return;
             }
         };
-        if let Some(prev) = &self.tracker
-            && s.time_ns <= prev.time_ns
-            && self.enabled(Hazard::H11Input)
-        {
-            self.reject_input(InputFault::StaleTimestamp);
+        if self.reject_if_stale(self.tracker.as_ref().map(|p| p.time_ns), s.time_ns) {
             return;
         }
         let fix = TrackerFix {
@@ -1592,11 +1594,7 @@ impl Controller {
             }
             return;
         }
-        if let Some(prev) = &self.robot
-            && s.time_ns <= prev.time_ns
-            && self.enabled(Hazard::H11Input)
-        {
-            self.reject_input(InputFault::StaleTimestamp);
+        if self.reject_if_stale(self.robot.as_ref().map(|p| p.time_ns), s.time_ns) {
             return;
         }
         self.robot = Some(s.clone());
