@@ -18,7 +18,7 @@ use criterion::{Criterion, criterion_group, criterion_main};
 use foramen_geometry::{Carm, Ct, Pose};
 use foramen_imaging::CarmGeometry;
 use foramen_imaging::Volume;
-use foramen_imaging::drr::{DrrRequest, DrrSettings, render, render_batch};
+use foramen_imaging::drr::{DrrObject, DrrRequest, DrrSettings, render, render_batch};
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 
 /// A volume of the given size and spacing at the CT origin, filled with a smooth pattern.
@@ -56,17 +56,18 @@ fn bench(c: &mut Criterion) {
 
     let mut group = c.benchmark_group("drr");
     group.sample_size(20);
-    let objects = [(&full, ap_pose(&full, 0.0))];
+    let objects = [DrrObject::new(&full, ap_pose(&full, 0.0))];
     group.bench_function("full_volume_384", |b| {
         b.iter(|| black_box(render(&g, black_box(&objects), &settings)))
     });
-    let objects = [(&vert, ap_pose(&vert, 0.0))];
+    let objects = [DrrObject::new(&vert, ap_pose(&vert, 0.0))];
     group.bench_function("vertebra_384", |b| {
         b.iter(|| black_box(render(&g, black_box(&objects), &settings)))
     });
 
-    let per: Vec<[(&Volume, Pose<Carm, Ct>); 1]> =
-        (0..16).map(|i| [(&vert, ap_pose(&vert, 0.01 * i as f64))]).collect();
+    let per: Vec<[DrrObject<'_>; 1]> = (0..16)
+        .map(|i| [DrrObject::new(&vert, ap_pose(&vert, 0.01 * i as f64))])
+        .collect();
     let requests: Vec<DrrRequest<'_>> = per
         .iter()
         .map(|o| DrrRequest {

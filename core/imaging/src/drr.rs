@@ -2,9 +2,9 @@
 //!
 //! # The specification (one, for every caller and every thread count)
 //!
-//! A DRR is rendered for a [`CarmGeometry`] and a list of objects, each a [`Volume`] with its
-//! pose `carm_from_ct` ([`Pose<Carm, Ct>`], camera from CT). Pixel `(u, v)` is the sum over
-//! the objects, in list order, of
+//! A DRR is rendered for a [`CarmGeometry`] and a list of [`DrrObject`]s, each a [`Volume`] in
+//! its own frame `S` with its pose `carm_from_volume` ([`Pose<Carm, S>`]). Pixel `(u, v)` is
+//! the sum over the objects, in list order, of
 //!
 //! ```text
 //! step · Σ_{n = 0}^{N} trilinear(volume, a + (t₀ + n·step) · b),   N = ⌊(t₁ − t₀) / step⌋
@@ -15,7 +15,7 @@
 //! * the ray leaves the source (the `Carm` origin) along the unit direction `d` through the
 //!   pixel centre ([`CarmGeometry::detector_point`]); `t` is the distance along it in mm;
 //! * `a + t·b` is that ray in the volume's continuous index space (voxel centres at integers):
-//!   `index = diag(1/spacing) · (ct_from_voxel⁻¹ · carm_from_ct⁻¹) · p_carm`, so `a` is the
+//!   `index = diag(1/spacing) · (frame_from_voxel⁻¹ · carm_from_volume⁻¹) · p_carm`, so `a` is the
 //!   source and `b` the image of `d`, both in index units;
 //! * `[t₀, t₁]` is the part of the ray that lies inside the box `[0, n_x−1] × [0, n_y−1] ×
 //!   [0, n_z−1]` (between the outermost voxel centres, as xreg does; the outer half voxel is
@@ -58,7 +58,7 @@
 //! increment, and the eight voxels are read as four two-element slices. There is no early
 //! ray termination (it would change results).
 
-use foramen_geometry::{Carm, Ct, Pose, Voxel};
+use foramen_geometry::{Carm, Frame, Pose, Voxel};
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::{IntoParallelIterator, ParallelIterator};
 
@@ -84,14 +84,54 @@ impl Default for DrrSettings {
     }
 }
 
-/// One DRR to render: a view's geometry and the objects seen in it, each with its
-/// `carm_from_ct` pose in that view. The objects' line integrals are summed.
+/// One object of a DRR: a volume in its own frame `S` (the CT for anatomy, the device model
+/// for the injector) placed in the view by `carm_from_volume`. The frames are checked when the
+/// object is made; afterwards only the composed `carm_from_voxel` is kept, so objects of
+/// different frames can share one list.
+#[derive(Copy, Clone, Debug)]
+pub struct DrrObject<'a> {
+    /// The values, x fastest.
+    data: &'a [f32],
+    /// Grid size.
+    dims: [usize; 3],
+    /// Voxel spacing (mm).
+    spacing: [f64; 3],
+    /// The (spacing-scaled) index frame in the view.
+    carm_from_voxel: Pose<Carm, Voxel>,
+}
+
+impl<'a> DrrObject<'a> {
+    /// `volume` (in its frame `S`) seen from the view with `carm_from_volume`.
+    #[must_use]
+    pub fn new<S: Frame>(volume: &'a Volume<S>, carm_from_volume: Pose<Carm, S>) -> Self {
+        Self {
+            data: &volume.data,
+            dims: volume.dims,
+            spacing: volume.spacing,
+            carm_from_voxel: carm_from_volume * volume.frame_from_voxel,
+        }
+    }
+
+    /// The composed placement of the volume's index frame in the view.
+    #[must_use]
+    pub fn carm_from_voxel(&self) -> Pose<Carm, Voxel> {
+        self.carm_from_voxel
+    }
+
+    /// Physical extent between the outermost voxel centres (mm).
+    fn extent_mm(&self) -> [f64; 3] {
+        [0, 1, 2].map(|a| (self.dims[a].saturating_sub(1)) as f64 * self.spacing[a])
+    }
+}
+
+/// One DRR to render: a view's geometry and the objects seen in it. The objects' line
+/// integrals are summed.
 #[derive(Copy, Clone, Debug)]
 pub struct DrrRequest<'a> {
     /// The view's intrinsic geometry (it sets the image size).
     pub geometry: &'a CarmGeometry,
-    /// The objects and their poses (camera from CT), summed in this order.
-    pub objects: &'a [(&'a Volume, Pose<Carm, Ct>)],
+    /// The objects with their poses in this view, summed in this order.
+    pub objects: &'a [DrrObject<'a>],
 }
 
 /// Renders one DRR: the sum over `objects` of their line integrals (see the module
@@ -100,7 +140,7 @@ pub struct DrrRequest<'a> {
 /// # Panics
 /// If `settings.step_mm` is not finite and positive.
 #[must_use]
-pub fn render(geometry: &CarmGeometry, objects: &[(&Volume, Pose<Carm, Ct>)], settings: &DrrSettings) -> Image {
+pub fn render(geometry: &CarmGeometry, objects: &[DrrObject<'_>], settings: &DrrSettings) -> Image {
     let mut images = render_batch(&[DrrRequest { geometry, objects }], settings);
     images
         .pop()
@@ -123,12 +163,7 @@ pub fn render_batch(requests: &[DrrRequest<'_>], settings: &DrrSettings) -> Vec<
     // Per request: per object set-up (index-space transform and the covered pixel rectangle).
     let setups: Vec<Vec<Object<'_>>> = requests
         .iter()
-        .map(|r| {
-            r.objects
-                .iter()
-                .map(|(vol, pose)| Object::new(vol, pose, r.geometry))
-                .collect()
-        })
+        .map(|r| r.objects.iter().map(|o| Object::new(o, r.geometry)).collect())
         .collect();
     let mut images: Vec<Image> = requests
         .iter()
@@ -172,13 +207,13 @@ struct Object<'a> {
 }
 
 impl<'a> Object<'a> {
-    fn new(volume: &'a Volume, carm_from_ct: &Pose<Carm, Ct>, g: &CarmGeometry) -> Self {
-        let voxel_from_carm: Pose<Voxel, Carm> = volume.ct_from_voxel.inverse() * carm_from_ct.inverse();
+    fn new(volume: &DrrObject<'a>, g: &CarmGeometry) -> Self {
+        let voxel_from_carm: Pose<Voxel, Carm> = volume.carm_from_voxel.inverse();
         let inv_s = Matrix3::from_diagonal(&Vector3::from(volume.spacing.map(|s| 1.0 / s)));
         let iso = voxel_from_carm.isometry();
         let m = inv_s * iso.rotation.to_rotation_matrix().into_inner();
         let a = inv_s * iso.translation.vector;
-        let poisoned = !(carm_from_ct.is_finite() && volume.ct_from_voxel.is_finite());
+        let poisoned = !volume.carm_from_voxel.is_finite();
         let dims = volume.dims;
         let (w, h) = (g.width, g.height);
         let empty = dims.iter().any(|&n| n < 2) || w == 0 || h == 0;
@@ -186,10 +221,10 @@ impl<'a> Object<'a> {
         if poisoned {
             rect = (0, w.saturating_sub(1), 0, h.saturating_sub(1));
         } else if !empty {
-            rect = pixel_rect(volume, carm_from_ct, g);
+            rect = pixel_rect(volume, g);
         }
         Self {
-            data: &volume.data,
+            data: volume.data,
             dims,
             a,
             m,
@@ -205,9 +240,9 @@ impl<'a> Object<'a> {
 /// The pixel rectangle `(u0, u1, v0, v1)` (inclusive) whose ray centres can meet the box of
 /// `volume`: the bounding box of its projected corners widened by one pixel, or the whole
 /// image when some corner is not in front of the source. `u0 > u1` when empty.
-fn pixel_rect(volume: &Volume, carm_from_ct: &Pose<Carm, Ct>, g: &CarmGeometry) -> (usize, usize, usize, usize) {
+fn pixel_rect(volume: &DrrObject<'_>, g: &CarmGeometry) -> (usize, usize, usize, usize) {
     let whole = (0, g.width - 1, 0, g.height - 1);
-    let carm_from_voxel = *carm_from_ct * volume.ct_from_voxel;
+    let carm_from_voxel = volume.carm_from_voxel;
     let ext = volume.extent_mm();
     let (mut umin, mut umax, mut vmin, mut vmax) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
     for c in 0..8 {

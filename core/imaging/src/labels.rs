@@ -366,7 +366,7 @@ impl LabelVolume {
         if (0..3).any(|a| (self.spacing[a] - volume.spacing[a]).abs() > 1e-6) {
             return mismatch(format!("spacing {:?} vs {:?}", self.spacing, volume.spacing));
         }
-        let (dt, dr) = self.ct_from_voxel.difference(&volume.ct_from_voxel);
+        let (dt, dr) = self.ct_from_voxel.difference(&volume.frame_from_voxel);
         if dt > 1e-4 || dr > 1e-6 || !dt.is_finite() || !dr.is_finite() {
             return mismatch(format!("placement differs by {dt:.3e} mm / {dr:.3e} rad"));
         }
@@ -417,7 +417,7 @@ impl HuToMu {
         Volume {
             dims: ct_hu.dims,
             spacing: ct_hu.spacing,
-            ct_from_voxel: ct_hu.ct_from_voxel,
+            frame_from_voxel: ct_hu.frame_from_voxel,
             data,
         }
     }
@@ -636,12 +636,12 @@ fn extract_one(
     }
     let s = Vector3::from(ct.spacing);
     let offset = Vector3::new(lo[0] as f64, lo[1] as f64, lo[2] as f64).component_mul(&s);
-    let rot = ct.ct_from_voxel.rotation();
-    let crop_pose: Pose<Ct, Voxel> = Pose::from_parts(ct.ct_from_voxel.translation() + rot * offset, rot);
+    let rot = ct.frame_from_voxel.rotation();
+    let crop_pose: Pose<Ct, Voxel> = Pose::from_parts(ct.frame_from_voxel.translation() + rot * offset, rot);
     let volume = Volume {
         dims: cd,
         spacing: ct.spacing,
-        ct_from_voxel: crop_pose,
+        frame_from_voxel: crop_pose,
         data,
     };
 

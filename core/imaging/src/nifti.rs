@@ -350,7 +350,7 @@ pub fn read_nifti_with_info(path: impl AsRef<Path>) -> Result<Nifti, NiftiError>
     let volume = Volume {
         dims: loaded.dims,
         spacing: loaded.spacing,
-        ct_from_voxel: loaded.ct_from_voxel,
+        frame_from_voxel: loaded.ct_from_voxel,
         data: loaded.data,
     };
     Ok(Nifti {
@@ -914,7 +914,7 @@ pub fn write_nifti(path: impl AsRef<Path>, volume: &Volume) -> Result<(), NiftiE
     if volume.dims.iter().any(|&d| d == 0 || d > i16::MAX as usize) {
         return Err(unwritable("every size must be between 1 and 32767"));
     }
-    if !volume.ct_from_voxel.is_finite() || !volume.spacing.iter().all(|s| s.is_finite() && *s > 0.0) {
+    if !volume.frame_from_voxel.is_finite() || !volume.spacing.iter().all(|s| s.is_finite() && *s > 0.0) {
         return Err(unwritable("the pose or the spacing is not finite and positive"));
     }
     let mut h = vec![0u8; WRITE_VOX_OFFSET];
@@ -954,8 +954,8 @@ pub fn write_nifti(path: impl AsRef<Path>, volume: &Volume) -> Result<(), NiftiE
 
     // RAS = diag(-1, -1, 1) (R diag(s) ijk + t); diag(-1, -1, 1) R is again a rotation.
     let flip = Matrix3::from_diagonal(&Vector3::new(-1.0, -1.0, 1.0));
-    let r_ras = flip * volume.ct_from_voxel.rotation().to_rotation_matrix().into_inner();
-    let t_ras = flip * volume.ct_from_voxel.translation();
+    let r_ras = flip * volume.frame_from_voxel.rotation().to_rotation_matrix().into_inner();
+    let t_ras = flip * volume.frame_from_voxel.translation();
     let mut q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r_ras));
     if q.w < 0.0 {
         q = UnitQuaternion::new_unchecked(-q.into_inner());

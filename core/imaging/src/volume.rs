@@ -1,21 +1,23 @@
-//! 3D scalar volumes on a regular grid, placed in the CT frame.
+//! 3D scalar volumes on a regular grid, placed in a frame of their own (the CT frame for
+//! anatomy, the device-model frame for the injection device).
 
-use foramen_geometry::{Ct, Pose, Voxel};
+use foramen_geometry::{Ct, Frame, Pose, Voxel};
 use serde::{Deserialize, Serialize};
 
 /// A regular 3D grid of `f32` values: voxel `(i, j, k)` is `data[(k * ny + j) * nx + i]`.
 ///
-/// `ct_from_voxel` maps continuous voxel-index coordinates (voxel centres at integer indices)
-/// to the CT frame (LPS, mm). It is a rigid pose; the voxel spacing is separate
-/// ([`Volume::spacing`]), so the full index→LPS map is `ct_from_voxel * diag(spacing)`.
+/// `frame_from_voxel` maps continuous voxel-index coordinates (voxel centres at integer
+/// indices) to the volume's frame `S` (for a CT, [`Ct`]: LPS, mm). It is a rigid pose; the voxel
+/// spacing is separate ([`Volume::spacing`]), so the full index→`S` map is
+/// `frame_from_voxel * diag(spacing)`.
 #[derive(Clone, Debug, PartialEq)]
-pub struct Volume {
+pub struct Volume<S: Frame = Ct> {
     /// Grid size `[nx, ny, nz]`.
     pub dims: [usize; 3],
     /// Voxel spacing along i, j, k (mm).
     pub spacing: [f64; 3],
-    /// Rigid placement of the (spacing-scaled) index frame in the CT frame.
-    pub ct_from_voxel: Pose<Ct, Voxel>,
+    /// Rigid placement of the (spacing-scaled) index frame in the volume's frame.
+    pub frame_from_voxel: Pose<S, Voxel>,
     /// Values, x fastest.
     pub data: Vec<f32>,
 }
@@ -28,14 +30,14 @@ pub struct VolumeHeader {
     /// Voxel spacing (mm).
     pub spacing: [f64; 3],
     /// Placement, as `[tx, ty, tz, qw, qx, qy, qz]`.
-    pub ct_from_voxel: [f64; 7],
+    pub frame_from_voxel: [f64; 7],
 }
 
-impl Volume {
+impl<S: Frame> Volume<S> {
     /// A volume; `None` if `data` does not hold `nx * ny * nz` values or a spacing is not
     /// positive and finite.
     #[must_use]
-    pub fn new(dims: [usize; 3], spacing: [f64; 3], ct_from_voxel: Pose<Ct, Voxel>, data: Vec<f32>) -> Option<Self> {
+    pub fn new(dims: [usize; 3], spacing: [f64; 3], frame_from_voxel: Pose<S, Voxel>, data: Vec<f32>) -> Option<Self> {
         let n = dims[0].checked_mul(dims[1])?.checked_mul(dims[2])?;
         if data.len() != n || !spacing.iter().all(|s| s.is_finite() && *s > 0.0) {
             return None;
@@ -43,7 +45,7 @@ impl Volume {
         Some(Self {
             dims,
             spacing,
-            ct_from_voxel,
+            frame_from_voxel,
             data,
         })
     }
@@ -64,12 +66,12 @@ impl Volume {
     /// The header.
     #[must_use]
     pub fn header(&self) -> VolumeHeader {
-        let t = self.ct_from_voxel.translation();
-        let q = self.ct_from_voxel.rotation();
+        let t = self.frame_from_voxel.translation();
+        let q = self.frame_from_voxel.rotation();
         VolumeHeader {
             dims: self.dims,
             spacing: self.spacing,
-            ct_from_voxel: [t.x, t.y, t.z, q.w, q.i, q.j, q.k],
+            frame_from_voxel: [t.x, t.y, t.z, q.w, q.i, q.j, q.k],
         }
     }
 }

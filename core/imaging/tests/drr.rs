@@ -3,7 +3,7 @@
 //! reference, summing objects, batching, and bit-identity for any thread count.
 
 use foramen_geometry::{Carm, Ct, Point, Pose, Voxel};
-use foramen_imaging::drr::{DrrRequest, DrrSettings, render, render_batch};
+use foramen_imaging::drr::{DrrObject, DrrRequest, DrrSettings, render, render_batch};
 use foramen_imaging::{CarmGeometry, Image, Volume};
 use nalgebra::{UnitQuaternion, Vector3};
 
@@ -33,9 +33,9 @@ fn volume(dims: [usize; 3], spacing: [f64; 3], f: impl Fn(usize, usize, usize) -
             }
         }
     }
-    let ct_from_voxel: Pose<Ct, Voxel> =
+    let frame_from_voxel: Pose<Ct, Voxel> =
         Pose::from_parts(Vector3::new(-31.0, 12.5, -140.0), rot([0.3, -1.0, 0.4], 0.7));
-    Volume::new(dims, spacing, ct_from_voxel, data).expect("volume")
+    Volume::new(dims, spacing, frame_from_voxel, data).expect("volume")
 }
 
 /// A camera-from-CT pose that puts the volume's centre about `depth` mm in front of the
@@ -43,7 +43,7 @@ fn volume(dims: [usize; 3], spacing: [f64; 3], f: impl Fn(usize, usize, usize) -
 fn pose_for(vol: &Volume, depth: f64, dx: f64, dy: f64, twist: f64) -> Pose<Carm, Ct> {
     let ext = vol.extent_mm();
     let centre_ct = vol
-        .ct_from_voxel
+        .frame_from_voxel
         .transform_point(&Point::new(ext[0] / 2.0, ext[1] / 2.0, ext[2] / 2.0));
     let r = rot([0.5, 0.2, -0.8], 1.1 + twist);
     let t = Vector3::new(dx, dy, depth) - r * centre_ct.coords.coords;
@@ -63,7 +63,7 @@ fn ray(g: &CarmGeometry, u: usize, v: usize) -> (Vector3<f64>, f64) {
 /// Chord `[t0, t1]` (mm) of the ray with the voxel-centre box of `vol`, computed in the
 /// volume's mm frame; `None` when it misses.
 fn chord(vol: &Volume, pose: &Pose<Carm, Ct>, d: &Vector3<f64>, t_det: f64) -> Option<(f64, f64)> {
-    let voxel_from_carm = vol.ct_from_voxel.inverse() * pose.inverse();
+    let voxel_from_carm = vol.frame_from_voxel.inverse() * pose.inverse();
     let a = voxel_from_carm.transform_point(&Point::origin()).coords.coords;
     let b = voxel_from_carm.rotation() * d;
     let ext = vol.extent_mm();
@@ -112,7 +112,7 @@ fn reference(vol: &Volume, pose: &Pose<Carm, Ct>, g: &CarmGeometry, u: usize, v:
     if (q - q.round()).abs() < 1e-7 && q > 0.5 {
         return None;
     }
-    let voxel_from_carm = vol.ct_from_voxel.inverse() * pose.inverse();
+    let voxel_from_carm = vol.frame_from_voxel.inverse() * pose.inverse();
     let mut sum = 0.0;
     for n in 0..=(q.floor() as usize) {
         let p = voxel_from_carm
@@ -154,14 +154,14 @@ fn a_point_like_volume_projects_where_the_pinhole_says() {
         (700.0, 25.0, -9.0, -0.9),
     ] {
         let pose = pose_for(&vol, depth, dx, dy, twist);
-        let img = render(&g, &[(&vol, pose)], &settings(0.05));
+        let img = render(&g, &[DrrObject::new(&vol, pose)], &settings(0.05));
         let p_voxel = Point::<Voxel>::new(
             centre[0] as f64 * vol.spacing[0],
             centre[1] as f64 * vol.spacing[1],
             centre[2] as f64 * vol.spacing[2],
         );
         let expected = g
-            .project(&(pose * vol.ct_from_voxel).transform_point(&p_voxel))
+            .project(&(pose * vol.frame_from_voxel).transform_point(&p_voxel))
             .unwrap();
         let (mut m, mut mu, mut mv) = (0.0f64, 0.0f64, 0.0f64);
         for v in 0..g.height {
@@ -188,7 +188,7 @@ fn a_homogeneous_box_gives_the_chord_length_times_mu() {
     let vol = volume([20, 30, 12], [0.7, 0.9, 2.0], |_, _, _| mu);
     let pose = pose_for(&vol, 520.0, 3.0, -2.0, 0.3);
     for step in [1.0, 0.25, 0.01] {
-        let img = render(&g, &[(&vol, pose)], &settings(step));
+        let img = render(&g, &[DrrObject::new(&vol, pose)], &settings(step));
         let mut hits = 0;
         for v in 0..g.height {
             for u in 0..g.width {
@@ -235,7 +235,7 @@ fn the_renderer_matches_a_plain_f64_reference() {
             6.0,
             -0.5 + 0.6 * k as f64,
         );
-        let img = render(&g, &[(&vol, pose)], &settings(step));
+        let img = render(&g, &[DrrObject::new(&vol, pose)], &settings(step));
         let mut checked = 0;
         for v in 0..g.height {
             for u in 0..g.width {
@@ -260,11 +260,19 @@ fn rays_that_miss_give_zero() {
     let vol = volume([16, 16, 16], [1.0, 1.0, 1.0], |_, _, _| 1.0);
     // Far off to the side, behind the source, and beyond the detector.
     for (depth, dx) in [(500.0, 400.0), (-300.0, 0.0), (1300.0, 0.0)] {
-        let img = render(&g, &[(&vol, pose_for(&vol, depth, dx, 0.0, 0.0))], &settings(0.5));
+        let img = render(
+            &g,
+            &[DrrObject::new(&vol, pose_for(&vol, depth, dx, 0.0, 0.0))],
+            &settings(0.5),
+        );
         assert!(img.pixels.iter().all(|&p| p == 0.0), "depth {depth}, dx {dx}");
     }
     // Partly in view: some pixels see it, the others are exactly zero.
-    let img = render(&g, &[(&vol, pose_for(&vol, 500.0, 26.0, 0.0, 0.0))], &settings(0.5));
+    let img = render(
+        &g,
+        &[DrrObject::new(&vol, pose_for(&vol, 500.0, 26.0, 0.0, 0.0))],
+        &settings(0.5),
+    );
     let lit = img.pixels.iter().filter(|&&p| p > 0.0).count();
     assert!(lit > 0 && lit < img.pixels.len() / 2, "{lit}");
     assert!(img.pixels.iter().all(|&p| p == 0.0 || p >= 0.5));
@@ -280,9 +288,9 @@ fn objects_sum() {
         pose_for(&b, 560.0, 3.0, -1.0, -0.7),
     );
     let s = settings(0.8);
-    let ia = render(&g, &[(&a, pa)], &s);
-    let ib = render(&g, &[(&b, pb)], &s);
-    let both = render(&g, &[(&a, pa), (&b, pb)], &s);
+    let ia = render(&g, &[DrrObject::new(&a, pa)], &s);
+    let ib = render(&g, &[DrrObject::new(&b, pb)], &s);
+    let both = render(&g, &[DrrObject::new(&a, pa), DrrObject::new(&b, pb)], &s);
     let mut overlap = 0;
     for ((x, y), z) in ia.pixels.iter().zip(&ib.pixels).zip(&both.pixels) {
         assert_eq!((x + y).to_bits(), z.to_bits());
@@ -319,7 +327,10 @@ fn batch_case() -> (Vec<CarmGeometry>, Volume, Volume, PosePairs) {
 fn a_batch_equals_one_by_one_and_is_bit_identical_for_any_thread_count() {
     let (views, a, b, poses) = batch_case();
     let s = settings(0.6);
-    let objects: Vec<[(&Volume, Pose<Carm, Ct>); 2]> = poses.iter().map(|p| [(&a, p[0]), (&b, p[1])]).collect();
+    let objects: Vec<[DrrObject<'_>; 2]> = poses
+        .iter()
+        .map(|p| [DrrObject::new(&a, p[0]), DrrObject::new(&b, p[1])])
+        .collect();
     let requests: Vec<DrrRequest<'_>> = objects
         .iter()
         .enumerate()
@@ -354,11 +365,19 @@ fn degenerate_inputs() {
     let flat = volume([16, 1, 16], [1.0, 1.0, 1.0], |_, _, _| 1.0);
     let good = pose_for(&vol, 500.0, 0.0, 0.0, 0.0);
     // A grid with a single layer has an empty voxel-centre box.
-    let img = render(&g, &[(&flat, pose_for(&flat, 500.0, 0.0, 0.0, 0.0))], &settings(0.5));
+    let img = render(
+        &g,
+        &[DrrObject::new(&flat, pose_for(&flat, 500.0, 0.0, 0.0, 0.0))],
+        &settings(0.5),
+    );
     assert!(img.pixels.iter().all(|&p| p == 0.0));
     // A non-finite pose poisons the whole image.
     let bad: Pose<Carm, Ct> = Pose::from_parts(Vector3::new(f64::NAN, 0.0, 500.0), UnitQuaternion::identity());
-    let img = render(&g, &[(&vol, good), (&vol, bad)], &settings(0.5));
+    let img = render(
+        &g,
+        &[DrrObject::new(&vol, good), DrrObject::new(&vol, bad)],
+        &settings(0.5),
+    );
     assert!(img.pixels.iter().all(|p| p.is_nan()));
     // No objects, no requests.
     assert!(render(&g, &[], &settings(1.0)).pixels.iter().all(|&p| p == 0.0));
@@ -371,5 +390,9 @@ fn degenerate_inputs() {
 fn a_zero_step_is_refused() {
     let g = geometry();
     let vol = volume([4, 4, 4], [1.0, 1.0, 1.0], |_, _, _| 1.0);
-    let _ = render(&g, &[(&vol, pose_for(&vol, 500.0, 0.0, 0.0, 0.0))], &settings(0.0));
+    let _ = render(
+        &g,
+        &[DrrObject::new(&vol, pose_for(&vol, 500.0, 0.0, 0.0, 0.0))],
+        &settings(0.0),
+    );
 }

@@ -208,7 +208,7 @@ fn index_code(dims: [usize; 3]) -> Vec<f64> {
 
 fn lps_of_voxel(vol: &Volume, i: usize, j: usize, k: usize) -> Point<Ct> {
     let s = vol.spacing;
-    vol.ct_from_voxel
+    vol.frame_from_voxel
         .transform_point(&Point::<Voxel>::new(i as f64 * s[0], j as f64 * s[1], k as f64 * s[2]))
 }
 
@@ -240,7 +240,7 @@ fn assert_geometry(vol: &Volume, ras: &[[f64; 4]; 3], slope: f64, inter: f64) {
 }
 
 fn rotation_det(vol: &Volume) -> f64 {
-    vol.ct_from_voxel
+    vol.frame_from_voxel
         .rotation()
         .to_rotation_matrix()
         .into_inner()
@@ -276,7 +276,7 @@ fn int16_with_scaling_and_a_reflected_sform_reads_with_exact_geometry() {
         assert_eq!(n.info.description, "test header");
         // LPS direction diag(1, -1, 1): the j axis is reversed, leaving no rotation at all.
         assert_eq!(n.info.flipped_axis, Some(1));
-        assert!((n.volume.ct_from_voxel.rotation().angle()).abs() < 1e-12);
+        assert!((n.volume.frame_from_voxel.rotation().angle()).abs() < 1e-12);
         assert_eq!(n.volume.dims, dims);
         assert_eq!(n.volume.spacing, [0.703125, 0.703125, 2.5]);
         assert_geometry(&n.volume, &spec.ras(), 0.5, -1024.0);
@@ -579,15 +579,15 @@ fn written_volumes_read_back_with_the_same_values_and_geometry() {
     let path = tmp("identity.nii");
     write_nifti(&path, &vol).unwrap();
     let back = read_nifti(&path).unwrap();
-    assert!(back.ct_from_voxel.difference(&vol.ct_from_voxel).0 < 1e-9);
-    assert!(back.ct_from_voxel.rotation().angle() < 1e-9);
+    assert!(back.frame_from_voxel.difference(&vol.frame_from_voxel).0 < 1e-9);
+    assert!(back.frame_from_voxel.rotation().angle() < 1e-9);
     // The sform is ignored if zeroed: the qform carries the same geometry.
     let mut bytes = std::fs::read(&path).unwrap();
     bytes[254] = 0;
     std::fs::write(&path, &bytes).unwrap();
     let q = read_nifti_with_info(&path).unwrap();
     assert_eq!(q.info.geometry, GeometrySource::Qform);
-    assert!(q.volume.ct_from_voxel.difference(&vol.ct_from_voxel).0 < 1e-6);
+    assert!(q.volume.frame_from_voxel.difference(&vol.frame_from_voxel).0 < 1e-6);
 
     let e = write_nifti(tmp("w.raw"), &vol).unwrap_err();
     assert!(matches!(e, NiftiError::UnsupportedExtension { .. }), "{e:?}");
@@ -623,7 +623,7 @@ fn hu_to_mu_follows_xreg() {
     .unwrap();
     let mu = m.apply(&ct);
     assert_eq!(mu.dims, ct.dims);
-    assert_eq!(mu.ct_from_voxel, ct.ct_from_voxel);
+    assert_eq!(mu.frame_from_voxel, ct.frame_from_voxel);
     let want = [0.0, 0.0, m.mu(0.0) as f32, m.mu(1000.0) as f32];
     assert_eq!(mu.data, want);
 }
@@ -683,7 +683,7 @@ fn two_boxes_give_the_right_crops_and_centroid_frames() {
     let margin = 2.0;
     let objs = extract_objects(&ct, &lv, &["vertebrae_L2", "vertebrae_L1"], margin).unwrap();
     assert_eq!(objs.len(), 2);
-    let rot = ct.ct_from_voxel.rotation();
+    let rot = ct.frame_from_voxel.rotation();
     let axis = |a: usize| rot * Vector3::ith(a, 1.0);
 
     for (o, name, label, lo, hi, long) in [
@@ -721,7 +721,9 @@ fn two_boxes_give_the_right_crops_and_centroid_frames() {
         assert_eq!(o.voxel_count, n);
         // Centroid: the box centre.
         let c = [0, 1, 2].map(|a| (lo[a] + hi[a]) as f64 / 2.0 * ct.spacing[a]);
-        let want = ct.ct_from_voxel.transform_point(&Point::<Voxel>::new(c[0], c[1], c[2]));
+        let want = ct
+            .frame_from_voxel
+            .transform_point(&Point::<Voxel>::new(c[0], c[1], c[2]));
         assert!(o.centroid_frame.origin().distance(&want) < 1e-9);
         // Axes: the box's edges by decreasing length, each with its largest |LPS component|
         // positive, z = x × y.
@@ -863,8 +865,8 @@ fn the_example_ct_loads_with_its_labels_and_vertebrae() {
     mask.check_same_grid(v).unwrap();
     println!(
         "ct_from_voxel: t = {:?}, q = {:?}",
-        v.ct_from_voxel.translation(),
-        v.ct_from_voxel.rotation()
+        v.frame_from_voxel.translation(),
+        v.frame_from_voxel.rotation()
     );
 
     // LPS bounding box of the voxel centres.
