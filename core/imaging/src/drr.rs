@@ -58,7 +58,7 @@
 //! increment, and the eight voxels are read as four two-element slices. There is no early
 //! ray termination (it would change results).
 
-use foramen_geometry::{Carm, Frame, Pose, Voxel};
+use foramen_geometry::{Carm, CarmView, Frame, Pose, Voxel};
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::{IntoParallelIterator, ParallelIterator};
 
@@ -116,6 +116,41 @@ impl<'a> DrrObject<'a> {
     #[must_use]
     pub fn carm_from_voxel(&self) -> Pose<Carm, Voxel> {
         self.carm_from_voxel
+    }
+
+    /// The object moved in the camera frame: `carm_from_volume ← delta · carm_from_volume`
+    /// (registration updates poses this way, see `foramen-registration`'s `se3`).
+    #[must_use]
+    pub fn moved(&self, delta: &Pose<Carm, Carm>) -> Self {
+        Self {
+            carm_from_voxel: *delta * self.carm_from_voxel,
+            ..*self
+        }
+    }
+
+    /// The object as another C-arm view sees it: `view_from_ref` maps the reference view's
+    /// `Carm` frame into view `k`'s source frame, and the result renders with view `k`'s
+    /// geometry (the renderer's camera is whichever view it is given).
+    #[must_use]
+    pub fn in_view(&self, view_from_ref: &Pose<CarmView, Carm>) -> Self {
+        let composed: Pose<CarmView, Voxel> = *view_from_ref * self.carm_from_voxel;
+        Self {
+            carm_from_voxel: Pose::from_isometry(*composed.isometry()),
+            ..*self
+        }
+    }
+
+    /// The eight corners of the volume's box (outermost voxel centres) in the camera frame.
+    #[must_use]
+    pub fn box_corners(&self) -> [foramen_geometry::Point<Carm>; 8] {
+        let ext = self.extent_mm();
+        core::array::from_fn(|c| {
+            self.carm_from_voxel.transform_point(&foramen_geometry::Point::<Voxel>::new(
+                if c & 1 == 0 { 0.0 } else { ext[0] },
+                if c & 2 == 0 { 0.0 } else { ext[1] },
+                if c & 4 == 0 { 0.0 } else { ext[2] },
+            ))
+        })
     }
 
     /// Physical extent between the outermost voxel centres (mm).

@@ -8,3 +8,7 @@
 pub mod cmaes;
 pub mod preprocess;
 pub mod similarity;
+pub mod engine;
+pub mod se3;
+pub mod pipeline;
+pub mod workflows;

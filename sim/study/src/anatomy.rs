@@ -1,0 +1,69 @@
+//! The study's anatomy: the example CT as attenuation, its vertebrae as objects, and the
+//! soft-tissue background (the CT with those vertebrae removed) that simulated X-rays add
+//! under the moved vertebrae.
+
+use std::path::{Path, PathBuf};
+
+use foramen_imaging::labels::{EXAMPLE_CT_VERTEBRAE, HuToMu, LabelTable, LabelVolume, ObjectVolume, extract_objects};
+use foramen_imaging::nifti::read_nifti;
+use foramen_imaging::volume::Volume;
+
+use crate::StudyError;
+
+/// The CT crop margin around each vertebra's label (mm): room for the trilinear support.
+pub const VERTEBRA_MARGIN_MM: f64 = 3.0;
+
+/// The anatomy of the study.
+#[derive(Debug)]
+pub struct Anatomy {
+    /// Where it was read from.
+    pub dir: PathBuf,
+    /// The CT minus the vertebrae (μ, mm⁻¹).
+    pub background: Volume,
+    /// The vertebrae, superior to inferior.
+    pub vertebrae: Vec<ObjectVolume>,
+}
+
+/// The default location of the example CT (`scripts/fetch-ct.sh` puts it there), overridden by
+/// `FORAMEN_CT_DIR`.
+#[must_use]
+pub fn default_ct_dir() -> PathBuf {
+    if let Some(d) = std::env::var_os("FORAMEN_CT_DIR") {
+        return PathBuf::from(d);
+    }
+    PathBuf::from(".cache/diffdrr/example-ct")
+}
+
+impl Anatomy {
+    /// Loads `cxr.nii.gz`, `mask.nii.gz` and `structures.csv` from `dir` and cuts out `names`
+    /// (TotalSegmentator names; the example CT's vertebrae when empty).
+    ///
+    /// # Errors
+    /// [`StudyError::Ct`] naming the file and the problem.
+    pub fn load(dir: &Path, names: &[&str]) -> Result<Self, StudyError> {
+        let names: Vec<&str> = if names.is_empty() { EXAMPLE_CT_VERTEBRAE.to_vec() } else { names.to_vec() };
+        let ct_path = dir.join("cxr.nii.gz");
+        let ct = read_nifti(&ct_path).map_err(|e| StudyError::Ct(format!("{}: {e}", ct_path.display())))?;
+        let mask_path = dir.join("mask.nii.gz");
+        let labels =
+            LabelVolume::read_nifti(&mask_path).map_err(|e| StudyError::Ct(format!("{}: {e}", mask_path.display())))?;
+        let csv = dir.join("structures.csv");
+        let table = LabelTable::read_csv(&csv).map_err(|e| StudyError::Ct(format!("{}: {e}", csv.display())))?;
+        let labels = labels.with_table(table);
+        let mu = HuToMu::default().apply(&ct);
+        let vertebrae = extract_objects(&mu, &labels, &names, VERTEBRA_MARGIN_MM)
+            .map_err(|e| StudyError::Ct(format!("{}: {e}", mask_path.display())))?;
+        let ids: Vec<u16> = vertebrae.iter().map(|v| v.label).collect();
+        let mut background = mu;
+        for (b, l) in background.data.iter_mut().zip(&labels.data) {
+            if ids.contains(l) {
+                *b = 0.0;
+            }
+        }
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            background,
+            vertebrae,
+        })
+    }
+}

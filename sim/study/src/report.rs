@@ -1,0 +1,267 @@
+//! Study outputs: per-trial CSV, merging shards, the Table I summary, thresholds, and the
+//! Fig. 5 joint histograms.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::StudyError;
+use crate::trial::Row;
+
+/// The CSV header of [`to_csv`].
+pub const CSV_HEADER: &str = "workflow,trial,seed,trans_mm,rot_deg,max_trans_mm,max_rot_deg,init_trans_mm,init_rot_deg,seconds,similarity";
+
+/// Rows as CSV (with header), in the given order.
+#[must_use]
+pub fn to_csv(rows: &[Row]) -> String {
+    let mut s = String::from(CSV_HEADER);
+    s.push('\n');
+    for r in rows {
+        let _ = writeln!(
+            s,
+            "{},{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.3},{:.6}",
+            r.workflow,
+            r.trial,
+            r.seed,
+            r.trans_mm,
+            r.rot_deg,
+            r.max_trans_mm,
+            r.max_rot_deg,
+            r.init_trans_mm,
+            r.init_rot_deg,
+            r.seconds,
+            r.similarity
+        );
+    }
+    s
+}
+
+/// Parses a CSV written by [`to_csv`] (`origin` names it in errors).
+///
+/// # Errors
+/// [`StudyError::Settings`] naming the file, line and field.
+pub fn from_csv(text: &str, origin: &str) -> Result<Vec<Row>, StudyError> {
+    let mut lines = text.lines();
+    match lines.next() {
+        Some(h) if h.trim() == CSV_HEADER => {}
+        other => {
+            return Err(StudyError::Settings(format!(
+                "{origin}: line 1 is {:?}, expected the study CSV header",
+                other.unwrap_or("")
+            )));
+        }
+    }
+    let mut rows = Vec::new();
+    for (i, line) in lines.enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let f: Vec<&str> = line.split(',').collect();
+        if f.len() != 11 {
+            return Err(StudyError::Settings(format!(
+                "{origin}: line {}: {} fields, expected 11",
+                i + 2,
+                f.len()
+            )));
+        }
+        let num = |k: usize| -> Result<f64, StudyError> {
+            f[k].parse::<f64>()
+                .map_err(|_| StudyError::Settings(format!("{origin}: line {}: field {} = {:?} is not a number", i + 2, k + 1, f[k])))
+        };
+        let int = |k: usize| -> Result<u64, StudyError> {
+            f[k].parse::<u64>().map_err(|_| {
+                StudyError::Settings(format!("{origin}: line {}: field {} = {:?} is not an integer", i + 2, k + 1, f[k]))
+            })
+        };
+        rows.push(Row {
+            workflow: f[0].to_string(),
+            trial: int(1)? as usize,
+            seed: int(2)?,
+            trans_mm: num(3)?,
+            rot_deg: num(4)?,
+            max_trans_mm: num(5)?,
+            max_rot_deg: num(6)?,
+            init_trans_mm: num(7)?,
+            init_rot_deg: num(8)?,
+            seconds: num(9)?,
+            similarity: num(10)?,
+        });
+    }
+    Ok(rows)
+}
+
+/// Reads and merges shard CSVs, sorted by (workflow, trial); a trial present twice is an error.
+///
+/// # Errors
+/// [`StudyError::Io`] or [`StudyError::Settings`].
+pub fn merge(paths: &[&Path]) -> Result<Vec<Row>, StudyError> {
+    let mut all: BTreeMap<(String, usize), Row> = BTreeMap::new();
+    for p in paths {
+        let text = std::fs::read_to_string(p).map_err(|source| StudyError::Io {
+            path: p.display().to_string(),
+            source,
+        })?;
+        for r in from_csv(&text, &p.display().to_string())? {
+            let key = (r.workflow.clone(), r.trial);
+            if all.contains_key(&key) {
+                return Err(StudyError::Settings(format!(
+                    "{}: trial {} of {} is also in another shard",
+                    p.display(),
+                    r.trial,
+                    r.workflow
+                )));
+            }
+            all.insert(key, r);
+        }
+    }
+    Ok(all.into_values().collect())
+}
+
+/// One workflow's summary line (Table I).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Summary {
+    /// Workflow.
+    pub workflow: String,
+    /// Trials.
+    pub n: usize,
+    /// Mean translation error (mm).
+    pub trans_mean: f64,
+    /// Its sample standard deviation.
+    pub trans_std: f64,
+    /// Mean rotation error (deg).
+    pub rot_mean: f64,
+    /// Its sample standard deviation.
+    pub rot_std: f64,
+    /// Fraction of trials within 2 mm and 2° (every object).
+    pub success: f64,
+    /// Median seconds per trial.
+    pub median_seconds: f64,
+}
+
+fn mean_std(v: &[f64]) -> (f64, f64) {
+    let n = v.len() as f64;
+    if v.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let m = v.iter().sum::<f64>() / n;
+    let var = if v.len() > 1 { v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / (n - 1.0) } else { 0.0 };
+    (m, var.sqrt())
+}
+
+/// The summary per workflow, in workflow name order.
+#[must_use]
+pub fn summarise(rows: &[Row]) -> Vec<Summary> {
+    let mut by: BTreeMap<&str, Vec<&Row>> = BTreeMap::new();
+    for r in rows {
+        by.entry(r.workflow.as_str()).or_default().push(r);
+    }
+    by.into_iter()
+        .map(|(w, rs)| {
+            let t: Vec<f64> = rs.iter().map(|r| r.trans_mm).collect();
+            let a: Vec<f64> = rs.iter().map(|r| r.rot_deg).collect();
+            let (tm, ts) = mean_std(&t);
+            let (am, as_) = mean_std(&a);
+            let ok = rs.iter().filter(|r| r.max_trans_mm <= 2.0 && r.max_rot_deg <= 2.0).count();
+            let mut secs: Vec<f64> = rs.iter().map(|r| r.seconds).collect();
+            secs.sort_by(f64::total_cmp);
+            Summary {
+                workflow: w.to_string(),
+                n: rs.len(),
+                trans_mean: tm,
+                trans_std: ts,
+                rot_mean: am,
+                rot_std: as_,
+                success: ok as f64 / rs.len() as f64,
+                median_seconds: secs[secs.len() / 2],
+            }
+        })
+        .collect()
+}
+
+/// The paper's Table I value `(mm mean, mm std, deg mean, deg std)` for a workflow, where it
+/// reports one.
+#[must_use]
+pub fn paper_value(workflow: &str) -> Option<(f64, f64, f64, f64)> {
+    Some(match workflow {
+        "single_view_vertebra" => (3.5, 2.9, 1.1, 1.9),
+        "single_view_device" => (2.2, 1.6, 1.6, 1.4),
+        "single_view_joint_device" => (1.7, 1.2, 0.9, 0.9),
+        "multi_view_vertebra" => (0.8, 0.3, 0.9, 0.7),
+        "multi_view_rigid_spine" => (3.7, 1.6, 2.9, 1.2),
+        "multi_view_device" => (0.2, 0.6, 1.2, 1.3),
+        _ => return None,
+    })
+}
+
+/// The accuracy targets `(max mean mm, max mean deg, min success)`; `None` where it
+/// sets none.
+#[must_use]
+pub fn target(workflow: &str) -> Option<(f64, f64, f64)> {
+    Some(match workflow {
+        "multi_view_vertebra" => (0.5, 0.5, 0.99),
+        "multi_view_device" => (0.2, 0.5, 0.99),
+        "single_view_vertebra" => (2.0, f64::INFINITY, 0.0),
+        "single_view_joint_device" => (1.0, 0.6, 0.0),
+        _ => return None,
+    })
+}
+
+/// The summary as a Markdown table beside the paper's values and the targets.
+#[must_use]
+pub fn table(summaries: &[Summary]) -> String {
+    let mut s = String::from(
+        "| workflow | n | translation (mm) | rotation (deg) | within 2 mm & 2° | median s | paper (mm, deg) | target |\n|---|---|---|---|---|---|---|---|\n",
+    );
+    for m in summaries {
+        let paper = paper_value(&m.workflow)
+            .map_or("—".to_string(), |p| format!("{:.1} ± {:.1}, {:.1} ± {:.1}", p.0, p.1, p.2, p.3));
+        let tgt = target(&m.workflow).map_or("—".to_string(), |t| {
+            let mut x = format!("≤ {} mm", t.0);
+            if t.1.is_finite() {
+                let _ = write!(x, ", ≤ {}°", t.1);
+            }
+            if t.2 > 0.0 {
+                let _ = write!(x, ", ≥ {:.0} %", t.2 * 100.0);
+            }
+            x
+        });
+        let _ = writeln!(
+            s,
+            "| {} | {} | {:.2} ± {:.2} | {:.2} ± {:.2} | {:.1} % | {:.1} | {} | {} |",
+            m.workflow,
+            m.n,
+            m.trans_mean,
+            m.trans_std,
+            m.rot_mean,
+            m.rot_std,
+            m.success * 100.0,
+            m.median_seconds,
+            paper,
+            tgt
+        );
+    }
+    s
+}
+
+/// The workflows whose summary misses its target, with why (empty when all pass). Thresholds
+/// may be scaled (`slack` ≥ 1 loosens the error bounds, for reduced CI runs).
+#[must_use]
+pub fn failures(summaries: &[Summary], slack: f64) -> Vec<String> {
+    let mut out = Vec::new();
+    for m in summaries {
+        if let Some((mm, deg, succ)) = target(&m.workflow) {
+            if !(m.trans_mean <= mm * slack) {
+                out.push(format!("{}: mean translation {:.3} mm > {:.3}", m.workflow, m.trans_mean, mm * slack));
+            }
+            if !(m.rot_mean <= deg * slack) {
+                out.push(format!("{}: mean rotation {:.3}° > {:.3}", m.workflow, m.rot_mean, deg * slack));
+            }
+            if m.success < succ {
+                out.push(format!("{}: success {:.1} % < {:.1} %", m.workflow, m.success * 100.0, succ * 100.0));
+            }
+        }
+    }
+    out
+}
