@@ -9,8 +9,9 @@
 //! * [`refine_pose`]: Levenberg–Marquardt on the reprojection error from a given pose;
 //! * [`solve_pnp`]: EPnP followed by the refinement, every correspondence trusted;
 //! * [`solve_pnp_ransac`]: seeded RANSAC over small EPnP samples, then a refit on the inliers;
-//! * [`rigid_fit`]: the least-squares rigid transform between paired 3D point sets (Kabsch),
-//!   which EPnP uses internally and the C-arm calibration needs on its own.
+//! * [`rigid_fit`]: the least-squares rigid transform between paired 3D point sets (Horn's
+//!   quaternion method, which cannot return a reflection), which EPnP uses internally and the
+//!   C-arm calibration needs on its own.
 //!
 //! This replaces xreg's `PnPPOSITAndReprojCMAES` (notes/xreg.md §5: POSIT, then CMA-ES on the
 //! summed squared reprojection error) with EPnP + a Gauss–Newton-type refinement, which is
@@ -29,7 +30,9 @@
 //! and are not maintained; `arrsac` 0.11 is a generic adaptive consensus driver over the
 //! `sample-consensus` traits with no PnP estimator, and its adaptive scheme is more than
 //! a few dozen BBs need. `opencv` is excluded because it needs the C++ libraries. EPnP, the
-//! refinement and a plain RANSAC are a few hundred lines, written here from the papers.
+//! refinement, a plain RANSAC and Horn's fit are written here from the papers cited below.
+//! nalgebra's dynamic matrices need its `alloc` feature, which the workspace does not enable,
+//! so the small dense algebra (Jacobi eigensolver, Householder least squares) is ours too.
 //!
 //! # Camera model
 //!
@@ -52,7 +55,8 @@
 //!    points (12 unknowns), `ρ ≤ 1e-8` uses three in the plane of the points (9 unknowns), and in
 //!    between both are solved and the one with the smaller reprojection error is kept.
 //!    `√(λ_max)` below `1e-9·(1 + ‖c_0‖)` is [`Degeneracy::Coincident`] and
-//!    `√(λ_mid/λ_max) < 1e-6` is [`Degeneracy::Collinear`].
+//!    `√(λ_mid/λ_max) < 1e-6` is [`Degeneracy::Collinear`]; pixels all within 1e-6 px of each
+//!    other are [`Degeneracy::Pixels`].
 //! 3. **Null space.** Each correspondence gives two rows of `M x = 0` in the camera control
 //!    points `x`; the right null vectors `v_k` of `M` are the eigenvectors of the smallest
 //!    eigenvalues of `MᵀM` (cyclic Jacobi, which keeps the small eigenvalues accurate).
@@ -61,9 +65,15 @@
 //!    products `β_k β_l`. As in the paper, `N = 1` (closed form), `N = 2` (`β11, β12, β22`),
 //!    `N = 3` (`β11, β12, β22, β13, β23`; in the planar case `β11, β12, β13`) and the `N = 4`
 //!    approximation (`β11, β12, β13, β14`) are solved by least squares, each refined by
-//!    Gauss–Newton on the distance residuals over its `N` betas. The sign is chosen so that the
-//!    points lie in front of the source, the pose follows from the 3D/3D fit of the world
-//!    points onto the camera points, and the candidate with the smallest reprojection error wins.
+//!    Gauss–Newton on the distance residuals over its `N` betas and, separately, over all of
+//!    them (as the authors' code does). In the non-planar case `N = 4` is also solved exactly by
+//!    the paper's relinearisation (§3.3), without which four-point problems, whose null space
+//!    is four-dimensional, fail about two times in three. The sign is chosen so that the
+//!    points lie in front of the source, the pose follows from the 3D/3D fit ([`rigid_fit`]'s
+//!    method) of the world points onto the camera points, and the candidate with the smallest
+//!    reprojection error wins (the pinhole formula is applied whatever the sign of `z`, so the
+//!    ranking is by fit alone); if that candidate puts a point behind the source the result is
+//!    [`PnpError::BehindSource`].
 //!
 //! # Refinement
 //!
@@ -77,6 +87,16 @@
 //! to machine precision; both count as converged), or after
 //! [`RefineSettings::max_iterations`] (not converged).
 //!
+//! **Planar ambiguity.** A small, nearly planar target has a second pose that explains the
+//! image almost as well: the plane tilted the other way about the line of sight (exactly
+//! equivalent under weak perspective). [`solve_pnp`] and the RANSAC refit therefore refine both
+//! the EPnP estimate and its flip `R' = (I − 2ddᵀ) R (I − 2nnᵀ)` (`d` the line of sight to the
+//! centroid, `n` the points' least-variance axis, centroid kept) and keep the lower cost, the
+//! start's result on ties up to rounding. This is done for every point set (it costs one more
+//! refinement). With noise the flip can genuinely win: this then is
+//! the least-squares answer, and the pose of such a target is only as good as the data allows.
+//! [`refine_pose`] refines only from the pose it is given.
+//!
 //! # RANSAC
 //!
 //! Each iteration draws [`RansacSettings::sample_size`] distinct correspondences (a partial
@@ -86,8 +106,9 @@
 //! `τ` the inlier threshold; its inliers are the points with `e_i ≤ τ`. Only hypotheses with at
 //! least [`RansacSettings::min_inliers`] inliers count. After each new best hypothesis the
 //! iteration budget shrinks to the standard `⌈ln(1 − confidence)/ln(1 − wˢ)⌉` (`w` the inlier
-//! ratio, `s` the sample size). The best hypothesis is then refit on its inliers (EPnP on the
-//! inliers and the hypothesis itself, each refined; the lower cost wins), the inliers are
+//! ratio, `s` the sample size). The best hypothesis is then refit on its inliers (the
+//! hypothesis refined, and EPnP on the inliers refined on both branches; the lowest cost
+//! wins), the inliers are
 //! reclassified under the new pose, and this repeats until the set no longer changes (at most
 //! [`MAX_REFIT_ROUNDS`] times).
 //!
@@ -100,7 +121,7 @@
 
 use foramen_geometry::{Carm, Frame, Point, Pose};
 use foramen_imaging::CarmGeometry;
-use nalgebra::{Matrix3, Matrix6, Rotation3, UnitQuaternion, Vector3, Vector6};
+use nalgebra::{Matrix3, Matrix6, Quaternion, Rotation3, UnitQuaternion, Vector3, Vector6};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -125,6 +146,8 @@ const NEAR_PLANAR_RATIO: f64 = 0.05;
 const COLLINEAR_RATIO: f64 = 1e-6;
 /// Below this `√λ_max / (1 + ‖centroid‖)` the points are coincident.
 const COINCIDENT_RATIO: f64 = 1e-9;
+/// Pixels all within this distance (px) of the first one count as coincident.
+const COINCIDENT_PIXELS_PX: f64 = 1e-6;
 /// Gauss–Newton iterations on the EPnP betas.
 const BETA_GN_ITERATIONS: usize = 10;
 /// Initial Levenberg–Marquardt damping (relative to the diagonal of `JᵀJ`).
@@ -137,8 +160,10 @@ const LM_MAX_DAMPING: f64 = 1e16;
 pub enum Degeneracy {
     /// All points (practically) coincide.
     Coincident,
-    /// All points lie (practically) on one straight line, so the rotation about it is free.
+    /// All points (practically) lie on one straight line, so the rotation about it is free.
     Collinear,
+    /// The pixels (practically) coincide, or admit no finite pose at all.
+    Pixels,
 }
 
 impl core::fmt::Display for Degeneracy {
@@ -146,6 +171,7 @@ impl core::fmt::Display for Degeneracy {
         f.write_str(match self {
             Self::Coincident => "the points coincide",
             Self::Collinear => "the points are collinear",
+            Self::Pixels => "the pixels coincide or admit no finite pose",
         })
     }
 }
@@ -194,9 +220,6 @@ pub enum PnpError {
         /// Iterations run.
         iterations: usize,
     },
-    /// EPnP found no finite pose: the pixels are degenerate (e.g. all in one spot).
-    #[error("no finite pose fits the pixels (degenerate image points)")]
-    NoSolution,
     /// The camera geometry has a non-finite value or a non-positive pixel pitch or SDD.
     #[error("invalid camera geometry (pixel pitch and SDD must be finite and > 0)")]
     InvalidCamera,
@@ -306,7 +329,9 @@ pub struct PnpResult<F: Frame> {
     pub residuals_px: Vec<f64>,
     /// Root mean square of the inliers' residuals (pixels).
     pub rms_px: f64,
-    /// Which correspondences the pose was fitted to (all `true` outside RANSAC).
+    /// The consensus set: all `true` outside RANSAC; in RANSAC the correspondences within the
+    /// inlier threshold under the final pose (which is fitted to exactly these once the refit
+    /// has settled).
     pub inliers: Vec<bool>,
     /// Number of `true` entries in `inliers`.
     pub num_inliers: usize,
@@ -331,7 +356,8 @@ pub struct RigidFit<To: Frame, From: Frame> {
     /// Root mean square of the residuals (mm).
     pub rms_mm: f64,
     /// True when the unconstrained optimum was a reflection and the guard turned it into the
-    /// best proper rotation (a sign of mirrored or mislabelled points).
+    /// best proper rotation, at a cost in fit (a sign of mirrored or mislabelled points); a
+    /// planar set, where the flip costs nothing, is not flagged.
     pub reflection_corrected: bool,
 }
 
@@ -344,8 +370,7 @@ pub struct RigidFit<To: Frame, From: Frame> {
 /// # Errors
 /// [`PnpError::LengthMismatch`], [`PnpError::NonFinite`], [`PnpError::TooFewPoints`] (fewer
 /// than [`MIN_POINTS`]), [`PnpError::InvalidCamera`], [`PnpError::Degenerate`], and
-/// [`PnpError::BehindSource`] when the best solution puts a point at or behind the source, and
-/// [`PnpError::NoSolution`] when the pixels admit no finite pose.
+/// [`PnpError::BehindSource`] when the best solution puts a point at or behind the source.
 pub fn epnp<F: Frame>(
     camera: &CarmGeometry,
     points: &[Point<F>],
@@ -529,9 +554,9 @@ pub fn reprojection_errors<F: Frame>(
         .collect()
 }
 
-/// The least-squares rigid transform `T` minimising `Σ ‖T · source_i − target_i‖²` (Kabsch:
-/// SVD of the cross-covariance, with the reflection guard that flips the axis of the smallest
-/// singular value when the unconstrained optimum is improper). Planar point sets are fine.
+/// The least-squares rigid transform `T` minimising `Σ ‖T · source_i − target_i‖²`, by Horn's
+/// closed-form unit-quaternion method: always a proper rotation, i.e. the same optimum as
+/// Kabsch's SVD with the reflection guard. Planar point sets (and three points) are fine.
 ///
 /// # Errors
 /// [`RigidFitError::LengthMismatch`], [`RigidFitError::NonFinite`],
@@ -561,7 +586,7 @@ pub fn rigid_fit<To: Frame, From: Frame>(
     let all: Vec<usize> = (0..src.len()).collect();
     let pca = Pca::of(&src, &all);
     pca.check().map_err(RigidFitError::Degenerate)?;
-    let (motion, reflection_corrected) = kabsch(&src, &dst, &all);
+    let (motion, reflection_corrected) = horn(&src, &dst, &all);
     let pose: Pose<To, From> = motion.to_pose();
     let residuals_mm: Vec<f64> = src
         .iter()
@@ -797,6 +822,14 @@ impl Problem {
         }
         let pca = Pca::of(&self.points, idx);
         pca.check().map_err(PnpError::Degenerate)?;
+        let first = self.pixels[idx[0]];
+        let spread = idx
+            .iter()
+            .map(|&i| libm::hypot(self.pixels[i][0] - first[0], self.pixels[i][1] - first[1]))
+            .fold(0.0, f64::max);
+        if spread <= COINCIDENT_PIXELS_PX {
+            return Err(PnpError::Degenerate(Degeneracy::Pixels));
+        }
         let ratio = pca.thickness();
         let mut best: Option<(f64, RigidMotion)> = None;
         let mut consider = |cand: Option<(f64, RigidMotion)>| {
@@ -813,7 +846,7 @@ impl Problem {
             consider(self.epnp_with(&pca, idx, true));
         }
         let Some((_, m)) = best else {
-            return Err(PnpError::NoSolution);
+            return Err(PnpError::Degenerate(Degeneracy::Pixels));
         };
         // The pose that fits best puts a point behind the source: the data says so.
         match self.first_behind(&m, idx) {
@@ -1015,7 +1048,7 @@ impl Problem {
         for (k, &i) in idx.iter().enumerate() {
             cam[i] = pc[k];
         }
-        let (motion, _) = kabsch(&self.points, &cam, idx);
+        let (motion, _) = horn(&self.points, &cam, idx);
         let cost = self.virtual_cost(&motion, idx);
         (cost.is_finite() && motion.translation.iter().all(|c| c.is_finite())).then_some((cost, motion))
     }
@@ -1423,8 +1456,16 @@ impl Pca {
     }
 }
 
-/// Kabsch fit of `src[i] → dst[i]` over `idx`; also whether the reflection guard acted.
-fn kabsch(src: &[Vector3<f64>], dst: &[Vector3<f64>], idx: &[usize]) -> (RigidMotion, bool) {
+/// Least-squares rigid fit of `src[i] → dst[i]` over `idx` by Horn's closed-form quaternion
+/// method (B. K. P. Horn, *Closed-form solution of absolute orientation using unit
+/// quaternions*, JOSA A 4(4), 1987): the rotation is the unit eigenvector of the largest
+/// eigenvalue of the symmetric 4×4 matrix built from the cross-covariance `H = Σ s dᵀ` of the
+/// centred points (our Jacobi eigensolver, accurate to rounding for any non-collinear set).
+/// A quaternion is always a proper rotation, so this *is* the reflection-guarded optimum (the
+/// same as Kabsch's SVD with the sign fix); the flag says whether the unconstrained optimum
+/// would have been a reflection that costs fit: `det H < 0` with a smallest singular value
+/// above `1e-12` of the largest.
+fn horn(src: &[Vector3<f64>], dst: &[Vector3<f64>], idx: &[usize]) -> (RigidMotion, bool) {
     let nf = idx.len() as f64;
     let cs = idx.iter().fold(Vector3::zeros(), |a, &i| a + src[i]) / nf;
     let cd = idx.iter().fold(Vector3::zeros(), |a, &i| a + dst[i]) / nf;
@@ -1432,34 +1473,23 @@ fn kabsch(src: &[Vector3<f64>], dst: &[Vector3<f64>], idx: &[usize]) -> (RigidMo
     for &i in idx {
         h += (src[i] - cs) * (dst[i] - cd).transpose();
     }
-    let svd = h.svd(true, true);
-    let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else {
-        // nalgebra always computes both when asked; identity as a defined fallback.
-        return (
-            RigidMotion {
-                rotation: UnitQuaternion::identity(),
-                translation: cd - cs,
-            },
-            false,
-        );
-    };
-    let v = v_t.transpose();
-    let mut reflection = false;
-    let mut d = Matrix3::identity();
-    if (v * u.transpose()).determinant() < 0.0 {
-        // Flip the axis of the smallest singular value (first index on ties).
-        let mut k = 0;
-        for i in 1..3 {
-            if svd.singular_values[i] < svd.singular_values[k] {
-                k = i;
-            }
-        }
-        d[(k, k)] = -1.0;
-        reflection = true;
-    }
-    let r = v * d * u.transpose();
-    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
+    let (sxx, sxy, sxz) = (h[(0, 0)], h[(0, 1)], h[(0, 2)]);
+    let (syx, syy, syz) = (h[(1, 0)], h[(1, 1)], h[(1, 2)]);
+    let (szx, szy, szz) = (h[(2, 0)], h[(2, 1)], h[(2, 2)]);
+    #[rustfmt::skip]
+    let n = [
+        sxx + syy + szz, syz - szy,       szx - sxz,        sxy - syx,
+        syz - szy,       sxx - syy - szz, sxy + syx,        szx + sxz,
+        szx - sxz,       sxy + syx,       -sxx + syy - szz, syz + szy,
+        sxy - syx,       szx + sxz,       syz + szy,        -sxx - syy + szz,
+    ];
+    let (_, vecs) = sym_eigen(&n, 4);
+    // Column 3: the eigenvector of the largest eigenvalue, (w, x, y, z).
+    let q = Quaternion::new(vecs[3], vecs[4 + 3], vecs[8 + 3], vecs[12 + 3]);
+    let rotation = UnitQuaternion::new_normalize(q);
     let translation = cd - rotation.transform_vector(&cs);
+    let sv = h.singular_values();
+    let reflection = h.determinant() < 0.0 && sv.min() > 1e-12 * sv.max();
     (RigidMotion { rotation, translation }, reflection)
 }
 
