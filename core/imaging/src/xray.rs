@@ -194,6 +194,8 @@ pub fn expose(line_integrals: &Image, settings: &XraySettings) -> Result<Image, 
         .iter()
         .map(|&c| match settings.output {
             XrayOutput::Counts => c as f32,
+            // `f64::max` would turn a NaN into the floor: keep it NaN.
+            XrayOutput::NegLog if c.is_nan() => f32::NAN,
             XrayOutput::NegLog => (-libm::log(c.max(1.0) / n0)) as f32,
         })
         .collect();

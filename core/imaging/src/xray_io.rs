@@ -762,22 +762,22 @@ pub fn read_npy(path: &Path) -> Result<Image, XrayIoError> {
             });
         }
     };
-    let shape_err = || XrayIoError::NpyShape {
+    let shape_err = |why: &str| XrayIoError::NpyShape {
         path: path.to_path_buf(),
         shape: format!(
-            "of shape {:?}{}",
+            "of shape {:?}{}{why}",
             header.shape,
             if header.fortran_order { " in Fortran order" } else { "" }
         ),
     };
     if header.fortran_order || header.shape.len() != 2 || header.shape.contains(&0) {
-        return Err(shape_err());
+        return Err(shape_err(""));
     }
     let (height, width) = (header.shape[0], header.shape[1]);
     let expected = height
         .checked_mul(width)
         .and_then(|n| n.checked_mul(dtype.size()))
-        .ok_or_else(shape_err)?;
+        .ok_or_else(|| shape_err(" (too large to address)"))?;
     let data = &bytes[end..];
     if data.len() != expected {
         return Err(XrayIoError::DataLength {
