@@ -17,6 +17,7 @@ pub mod labels;
 pub mod nifti;
 pub mod volume;
 pub mod xray;
+pub mod xray_dicom;
 pub mod xray_io;
 
 pub use camera::CarmGeometry;

@@ -46,7 +46,9 @@
 //! refuse non-finite pixels (writers refuse them too, so nothing is written that cannot be
 //! read back).
 //!
-//! DICOM is not handled here (not yet implemented).
+//! * **DICOM** (`.dcm`, `.dicom`): single-frame uncompressed grayscale images, read and
+//!   written by [`crate::xray_dicom`]; the geometry comes from the DICOM attributes, so there is
+//!   no sidecar (and `photons_per_pixel` is not kept).
 
 use std::fs;
 use std::io::{BufReader, BufWriter, Cursor, Write};
@@ -291,8 +293,8 @@ impl NpyDtype {
 /// Why an X-ray image could not be read or written. Every variant names the file.
 #[derive(Debug, thiserror::Error)]
 pub enum XrayIoError {
-    /// The name ends in neither `.png` nor `.npy`.
-    #[error("{path}: cannot tell the format from the name (expected .png or .npy)")]
+    /// The name ends in none of `.png`, `.npy`, `.dcm`, `.dicom`.
+    #[error("{path}: cannot tell the format from the name (expected .png, .npy, .dcm or .dicom)")]
     UnsupportedExtension {
         /// The file.
         path: PathBuf,
@@ -425,6 +427,14 @@ pub enum XrayIoError {
         /// Why not.
         reason: &'static str,
     },
+    /// The DICOM file cannot be read as a single-frame uncompressed grayscale X-ray, or written.
+    #[error("{path}: {reason}")]
+    Dicom {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong (the attribute and the value).
+        reason: String,
+    },
     /// The image to write is inconsistent (pixel count, or a geometry of another size).
     #[error("{path}: cannot write this image: {reason}")]
     BadImage {
@@ -445,6 +455,7 @@ pub fn sidecar_path(image_path: &Path) -> PathBuf {
 enum Kind {
     Png,
     Npy,
+    Dicom,
 }
 
 fn kind_of(path: &Path) -> Result<Kind, XrayIoError> {
@@ -455,6 +466,7 @@ fn kind_of(path: &Path) -> Result<Kind, XrayIoError> {
     match ext.as_str() {
         "png" => Ok(Kind::Png),
         "npy" => Ok(Kind::Npy),
+        "dcm" | "dicom" => Ok(Kind::Dicom),
         _ => Err(XrayIoError::UnsupportedExtension {
             path: path.to_path_buf(),
         }),
@@ -468,7 +480,8 @@ fn io_err(path: &Path) -> impl Fn(std::io::Error) -> XrayIoError + '_ {
     }
 }
 
-/// Reads an image (`.png` or `.npy`, by the name) and its sidecar ([`sidecar_path`]).
+/// Reads an image (`.png` or `.npy` with its sidecar ([`sidecar_path`]), or DICOM, by the
+/// name).
 ///
 /// # Errors
 /// See [`XrayIoError`]: the image file's problems name the image, the sidecar's name the
@@ -476,6 +489,9 @@ fn io_err(path: &Path) -> impl Fn(std::io::Error) -> XrayIoError + '_ {
 pub fn read_xray(path: impl AsRef<Path>) -> Result<XrayImage, XrayIoError> {
     let path = path.as_ref();
     let kind = kind_of(path)?;
+    if kind == Kind::Dicom {
+        return crate::xray_dicom::read_dicom(path);
+    }
     let side_path = sidecar_path(path);
     let text = fs::read_to_string(&side_path).map_err(io_err(&side_path))?;
     let sidecar: XraySidecar = serde_json::from_str(&text).map_err(|source| XrayIoError::Json {
@@ -491,6 +507,8 @@ pub fn read_xray(path: impl AsRef<Path>) -> Result<XrayImage, XrayIoError> {
             });
             read_png(path, scale)?
         }
+        // Handled above, before the sidecar.
+        Kind::Dicom => return crate::xray_dicom::read_dicom(path),
         Kind::Npy => {
             if sidecar.png_scale.is_some() {
                 return Err(XrayIoError::BadSidecar {
@@ -518,7 +536,7 @@ pub fn read_xray(path: impl AsRef<Path>) -> Result<XrayImage, XrayIoError> {
 }
 
 /// Writes an image and its sidecar: a 16-bit PNG (scaled as in the module docs) or an `.npy`
-/// of dtype `<f4`, by the name.
+/// of dtype `<f4`, by the name; or a DICOM file (no sidecar, [`crate::xray_dicom`]).
 ///
 /// # Errors
 /// As [`write_xray_with`].
@@ -562,6 +580,7 @@ pub fn write_xray_with(path: impl AsRef<Path>, x: &XrayImage, dtype: NpyDtype) -
         .map_err(|e| bad(format!("invalid geometry or metadata: {e}")))?;
     check_finite(path, img)?;
     match kind {
+        Kind::Dicom => return crate::xray_dicom::write_dicom(path, x),
         Kind::Png => {
             let scale = png_scale_for(img);
             sidecar.png_scale = Some(scale);
@@ -591,7 +610,7 @@ fn check_finite(path: &Path, img: &Image) -> Result<(), XrayIoError> {
 }
 
 /// Identity for integer images in 0..=65535, else `[min, max] → 0..=65535`.
-fn png_scale_for(img: &Image) -> PngScale {
+pub(crate) fn png_scale_for(img: &Image) -> PngScale {
     let integral = img
         .pixels
         .iter()

@@ -475,7 +475,7 @@ fn writers_refuse_what_readers_would() {
         XrayIoError::BadImage { .. }
     ));
     let x = line_integral(5, 4);
-    for name in ["x.tiff", "x", "x.dcm"] {
+    for name in ["x.tiff", "x", "x.nii"] {
         let e = write_xray(tmp(name), &x).unwrap_err();
         assert!(matches!(e, XrayIoError::UnsupportedExtension { .. }), "{e}");
         assert!(matches!(
