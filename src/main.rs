@@ -4,6 +4,9 @@
 //! report. Later subcommands (replay, registration, calibration, planning) join it here.
 #![forbid(unsafe_code)]
 
+mod register_cmd;
+mod study_cmd;
+
 use std::process::ExitCode;
 use std::time::Instant;
 
@@ -50,6 +53,12 @@ enum Cmd {
         #[command(subcommand)]
         command: LogCmd,
     },
+    /// The paper's simulation study (Table I): every registration workflow over seeded trials
+    /// on the example CT; CSV per trial, summary table, joint error histograms.
+    Study(study_cmd::StudyArgs),
+    /// Register C-arm images to the CT and the device model (a documented JSON problem →
+    /// JSON result with poses, quality metrics and timings; `--overlay` draws the outlines).
+    Register(register_cmd::RegisterArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -141,6 +150,8 @@ fn main() -> ExitCode {
     match cli.command {
         Cmd::Simulate(args) => simulate(&args),
         Cmd::Replay { log } => replay_cmd(&log),
+        Cmd::Study(args) => study_cmd::study_cmd(&args),
+        Cmd::Register(args) => register_cmd::register_cmd(&args),
         Cmd::Log {
             command: LogCmd::Inspect { log },
         } => inspect_cmd(&log),

@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use foramen_imaging::labels::{EXAMPLE_CT_VERTEBRAE, HuToMu, LabelTable, LabelVolume, ObjectVolume, extract_objects};
 use foramen_imaging::nifti::read_nifti;
 use foramen_imaging::volume::Volume;
+use foramen_imaging::xray::soft_tissue_background;
 
 use crate::StudyError;
 
@@ -53,13 +54,8 @@ impl Anatomy {
         let mu = HuToMu::default().apply(&ct);
         let vertebrae = extract_objects(&mu, &labels, &names, VERTEBRA_MARGIN_MM)
             .map_err(|e| StudyError::Ct(format!("{}: {e}", mask_path.display())))?;
-        let ids: Vec<u16> = vertebrae.iter().map(|v| v.label).collect();
-        let mut background = mu;
-        for (b, l) in background.data.iter_mut().zip(&labels.data) {
-            if ids.contains(l) {
-                *b = 0.0;
-            }
-        }
+        let background = soft_tissue_background(&mu, &labels, &names)
+            .map_err(|e| StudyError::Ct(format!("{}: {e}", mask_path.display())))?;
         Ok(Self {
             dir: dir.to_path_buf(),
             background,

@@ -10,6 +10,7 @@
 #![forbid(unsafe_code)]
 
 pub mod anatomy;
+pub mod report;
 pub mod trial;
 
 /// Why the study could not run.

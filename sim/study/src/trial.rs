@@ -2,10 +2,13 @@
 
 use std::time::Instant;
 
-use foramen_geometry::{Carm, CarmView, Ct, Point, Pose, Vertebra};
+use foramen_geometry::{Carm, CarmView, Ct, Device, Point, Pose, Vertebra};
 use foramen_imaging::camera::CarmGeometry;
+use foramen_imaging::device::DeviceModel;
 use foramen_imaging::drr::{DrrObject, DrrRequest, DrrSettings, render_batch};
 use foramen_imaging::image::Image;
+use foramen_imaging::xray::{SpineDeformation, XrayOutput, XraySettings, expose, random_spine_deformation};
+use foramen_registration::preprocess::log_transform;
 use foramen_registration::pipeline::{PreparedImage, Schedule};
 use foramen_registration::se3;
 use foramen_registration::workflows::{self, VertebraSettings};
@@ -41,6 +44,19 @@ pub struct StudyConfig {
     pub vertebra: VertebraSettings,
     /// The border crop at full resolution (px; xreg 50).
     pub crop_px: usize,
+    /// Photons per pixel of the simulated exposures at full resolution (`None`: noise-free
+    /// line integrals). A binned image collects `1/scale²` times as many per pixel.
+    pub photons_per_pixel: Option<f64>,
+    /// Device configurations per view (the paper's joint registration: 3).
+    pub device_configs: usize,
+    /// Robot moves between configurations: rotation uniform in ±this per axis (deg).
+    pub config_rot_deg: f64,
+    /// … and translation length uniform in [0, this] (mm).
+    pub config_trans_mm: f64,
+    /// Device height above the spine centroid, towards the detector (mm).
+    pub device_height_mm: f64,
+    /// Registration schedule of the multi-view device refinement (eq. 2).
+    pub device_refine: Schedule,
 }
 
 impl Default for StudyConfig {
@@ -61,6 +77,16 @@ impl Default for StudyConfig {
                 sweeps: 1,
             },
             crop_px: 50,
+            photons_per_pixel: Some(2000.0),
+            device_configs: 3,
+            config_rot_deg: 10.0,
+            config_trans_mm: 20.0,
+            device_height_mm: 90.0,
+            device_refine: {
+                let mut s = Schedule::standard();
+                s.levels.remove(0);
+                s
+            },
         }
     }
 }
@@ -116,6 +142,15 @@ pub struct Setup {
     pub spine_init: Pose<Carm, Ct>,
     /// The views `T_{Ck←C0}` (view 0 identity).
     pub views: Vec<Pose<CarmView, Carm>>,
+    /// The device's true pose in configuration 0, `T_{C0←D0}`.
+    pub device: Pose<Carm, Device>,
+    /// The configurations `T_{D0←Dj}` (`configs[0]` identity), as tracker and hand-eye give them.
+    pub configs: Vec<Pose<Device, Device>>,
+    /// The device's initial estimate per view, in that view's own source frame.
+    pub device_init: Vec<Pose<Carm, Device>>,
+    /// The seeds of the exposures' photon noise: spine image of view k is `noise_seed + 100k`,
+    /// device image (k, j) `noise_seed + 100k + 1 + j`.
+    pub noise_seed: u64,
 }
 
 /// Draws trial `index` of a study seeded with `study_seed`.
@@ -134,16 +169,18 @@ pub fn sample(anatomy: &Anatomy, config: &StudyConfig, study_seed: u64, index: u
     let place_r = random_rotation(&mut rng, 3.0 * DEG) * ap_rotation();
     let place_t = iso.coords.coords + random_translation(&mut rng, 5.0) - place_r * c;
     let spine: Pose<Carm, Ct> = Pose::from_parts(place_t, place_r);
-    let vertebrae = anatomy
-        .vertebrae
-        .iter()
-        .map(|v| {
-            let r = random_rotation(&mut rng, config.deform_deg * DEG);
-            let cm = v.centroid_frame.translation();
-            let d: Pose<Ct, Ct> = Pose::from_parts(cm - r * cm, r);
-            spine * d
-        })
-        .collect();
+    let frames: Vec<_> = anatomy.vertebrae.iter().map(|v| v.centroid_frame).collect();
+    let bounds = SpineDeformation {
+        max_rotation_deg: [config.deform_deg; 3],
+        max_translation_mm: [0.0; 3],
+    };
+    // The bounds are checked by `StudyConfig::validate`; a bad one gives the undeformed spine.
+    let motions = random_spine_deformation(&frames, &bounds, &mut rng).unwrap_or_default();
+    let vertebrae = if motions.len() == frames.len() {
+        motions.iter().map(|m| m.carm_from_crop(spine)).collect()
+    } else {
+        vec![spine; frames.len()]
+    };
     let init_r = random_rotation(&mut rng, config.init_rot_deg * DEG);
     let init_t = random_translation(&mut rng, config.init_trans_mm);
     let pivot = spine.transform_point(&Point::from(nalgebra::Point3::from(c)));
@@ -153,6 +190,34 @@ pub fn sample(anatomy: &Anatomy, config: &StudyConfig, study_seed: u64, index: u
     let a1 = (lo + rng.random::<f64>() * (hi - lo)) * DEG;
     let a2 = (lo + rng.random::<f64>() * (hi - lo)) * DEG;
     let views = vec![Pose::identity_between(), orbital_view(&iso, a1), orbital_view(&iso, -a2)];
+    // The device above the spine (towards the detector), its tube pointing down at the spine
+    // (device +z along camera −z), turned a little.
+    let down = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(Matrix3::new(
+        1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0,
+    )));
+    let dev_r = random_rotation(&mut rng, 15.0 * DEG) * down;
+    let dev_t = iso.coords.coords + Vector3::new(0.0, 0.0, -config.device_height_mm) + random_translation(&mut rng, 10.0);
+    let device: Pose<Carm, Device> = Pose::from_parts(dev_t, dev_r);
+    let mut configs = vec![Pose::identity()];
+    for _ in 1..config.device_configs.max(1) {
+        let r = random_rotation(&mut rng, config.config_rot_deg * DEG);
+        let t = random_translation(&mut rng, config.config_trans_mm);
+        configs.push(Pose::from_parts(t, r));
+    }
+    let device_init = views
+        .iter()
+        .map(|v| {
+            // The device's pose in view k's own source frame (the study knows the views).
+            let in_view: Pose<CarmView, Device> = *v * device;
+            let truth: Pose<Carm, Device> = Pose::from_isometry(*in_view.isometry());
+            let r = random_rotation(&mut rng, config.init_rot_deg * DEG);
+            let t = random_translation(&mut rng, config.init_trans_mm);
+            let pivot = truth.origin();
+            let d = se3::delta_about(&pivot, &se3::log(&r, &Vector3::zeros()));
+            Pose::<Carm, Carm>::from_parts(t, UnitQuaternion::identity()) * d * truth
+        })
+        .collect();
+    let noise_seed = rng.random::<u64>();
     Setup {
         index,
         seed,
@@ -160,6 +225,10 @@ pub fn sample(anatomy: &Anatomy, config: &StudyConfig, study_seed: u64, index: u
         vertebrae,
         spine_init,
         views,
+        device,
+        configs,
+        device_init,
+        noise_seed,
     }
 }
 
@@ -262,6 +331,195 @@ fn last_similarity(r: &foramen_registration::pipeline::RunResult) -> f64 {
     })
 }
 
+/// The DRR step used for the device, in simulation and registration (mm): half its voxel.
+pub const DEVICE_STEP_MM: f64 = 0.25;
+
+/// Exposes line integrals as the C-arm would (photon counts with Poisson noise, at the
+/// binned pixel's photon budget) and log-transforms them as the registration's preprocessing
+/// does (smoothed-max `I0`); noise-free line integrals when `config.photons_per_pixel` is `None`.
+fn exposure(line_integrals: &Image, config: &StudyConfig, seed: u64) -> Image {
+    let Some(n0) = config.photons_per_pixel else {
+        return line_integrals.clone();
+    };
+    let settings = XraySettings {
+        photons_per_pixel: n0 / (config.detector_scale * config.detector_scale),
+        seed,
+        noise: true,
+        blur_sigma_px: None,
+        output: XrayOutput::Counts,
+    };
+    // Settings are validated with the study config; fall back to the noise-free image.
+    expose(line_integrals, &settings)
+        .ok()
+        .and_then(|c| log_transform(&c))
+        .unwrap_or_else(|| line_integrals.clone())
+}
+
+/// Every simulated X-ray of a trial.
+#[derive(Clone, Debug)]
+pub struct Images {
+    /// Spine image per view (after exposure and log transform).
+    pub spine: Vec<Image>,
+    /// Device image per view and configuration, `device[k][j]` (the anatomy behind it).
+    pub device: Vec<Vec<Image>>,
+}
+
+/// Simulates the trial's X-rays: per view the spine alone, then the device in each
+/// configuration over the same anatomy.
+#[must_use]
+pub fn simulate(anatomy: &Anatomy, model: &DeviceModel, setup: &Setup, config: &StudyConfig) -> Images {
+    let g = detector(config);
+    let anatomy_li = spine_images(anatomy, setup, config);
+    let dev_objects: Vec<Vec<DrrObject<'_>>> = setup
+        .views
+        .iter()
+        .flat_map(|v| {
+            setup
+                .configs
+                .iter()
+                .map(move |c| vec![DrrObject::new(&model.volume, setup.device * *c).in_view(v)])
+        })
+        .collect();
+    let requests: Vec<DrrRequest<'_>> = dev_objects
+        .iter()
+        .map(|o| DrrRequest {
+            geometry: &g,
+            objects: o,
+        })
+        .collect();
+    let dev_li = render_batch(&requests, &DrrSettings { step_mm: DEVICE_STEP_MM });
+    let nj = setup.configs.len();
+    let spine = anatomy_li
+        .iter()
+        .enumerate()
+        .map(|(k, li)| exposure(li, config, setup.noise_seed.wrapping_add(100 * k as u64)))
+        .collect();
+    let device = anatomy_li
+        .iter()
+        .enumerate()
+        .map(|(k, li)| {
+            (0..nj)
+                .map(|j| {
+                    let mut sum = li.clone();
+                    for (a, b) in sum.pixels.iter_mut().zip(&dev_li[k * nj + j].pixels) {
+                        *a += *b;
+                    }
+                    exposure(&sum, config, setup.noise_seed.wrapping_add(100 * k as u64 + 1 + j as u64))
+                })
+                .collect()
+        })
+        .collect();
+    Images { spine, device }
+}
+
+fn registration_error(trial: usize, workflow: &'static str) -> impl Fn(foramen_registration::engine::RegistrationError) -> StudyError {
+    move |source| StudyError::Registration {
+        trial,
+        workflow,
+        source,
+    }
+}
+
+fn device_error(truth: &Pose<Carm, Device>, est: &Pose<Carm, Device>) -> (f64, f64) {
+    let (r, t) = se3::magnitude(&(truth.inverse() * *est));
+    (t, r / DEG)
+}
+
+/// The device workflows: single image, joint over the configurations (eq. 1), and multi-view
+/// (eq. 2). Returns the rows and the C-arm views the multi-view registration recovered.
+///
+/// # Errors
+/// [`StudyError::Registration`].
+pub fn device_workflows(
+    model: &DeviceModel,
+    setup: &Setup,
+    config: &StudyConfig,
+    images: &Images,
+) -> Result<(Vec<Row>, Vec<Pose<CarmView, Carm>>), StudyError> {
+    let g = detector(config);
+    let mut schedule = config.schedule.clone();
+    schedule.step_mm = DEVICE_STEP_MM;
+    let mut refine = config.device_refine.clone();
+    refine.step_mm = DEVICE_STEP_MM;
+    let factors = schedule.factors();
+    let e = |w| registration_error(setup.index, w);
+    let prep = |img: &Image| {
+        PreparedImage::new(img, &g, config.crop_px, &factors, config.detector_scale, Pose::identity_between())
+    };
+    let per_view: Vec<Vec<PreparedImage>> = images
+        .device
+        .iter()
+        .map(|v| v.iter().map(prep).collect::<Result<Vec<_>, _>>())
+        .collect::<Result<_, _>>()
+        .map_err(e("prepare"))?;
+    let init0 = setup.device_init[0];
+    let init_err = vec![device_error(&setup.device, &init0)];
+    let mut rows = Vec::new();
+
+    let t = Instant::now();
+    let single = workflows::device(
+        &per_view[0][..1],
+        &model.volume,
+        &model.rotation_centre,
+        init0,
+        &setup.configs[..1],
+        &schedule,
+        setup.seed.wrapping_add(11),
+    )
+    .map_err(e("single_view_device"))?;
+    rows.push(summarise(
+        "single_view_device",
+        setup,
+        &[device_error(&setup.device, &single.pose)],
+        &init_err,
+        t.elapsed().as_secs_f64(),
+        last_similarity(&single.run),
+    ));
+
+    let t = Instant::now();
+    let joint = workflows::device(
+        &per_view[0],
+        &model.volume,
+        &model.rotation_centre,
+        init0,
+        &setup.configs,
+        &schedule,
+        setup.seed.wrapping_add(13),
+    )
+    .map_err(e("single_view_joint_device"))?;
+    rows.push(summarise(
+        "single_view_joint_device",
+        setup,
+        &[device_error(&setup.device, &joint.pose)],
+        &init_err,
+        t.elapsed().as_secs_f64(),
+        last_similarity(&joint.run),
+    ));
+
+    let t = Instant::now();
+    let multi = workflows::multi_view_device(
+        &per_view,
+        &model.volume,
+        &model.rotation_centre,
+        &setup.device_init,
+        &setup.configs,
+        &schedule,
+        &refine,
+        setup.seed.wrapping_add(17),
+    )
+    .map_err(e("multi_view_device"))?;
+    let sim = multi.runs.last().map_or(f64::NAN, last_similarity);
+    rows.push(summarise(
+        "multi_view_device",
+        setup,
+        &[device_error(&setup.device, &multi.device)],
+        &init_err,
+        t.elapsed().as_secs_f64(),
+        sim,
+    ));
+    Ok((rows, multi.views))
+}
+
 /// Runs the spine workflows of one trial: single-view rigid and vertebra-by-vertebra, and (with
 /// `views` — the C-arm views as the device registration estimated them, or the truth)
 /// multi-view rigid and vertebra-by-vertebra.
@@ -272,21 +530,15 @@ pub fn spine_workflows(
     anatomy: &Anatomy,
     setup: &Setup,
     config: &StudyConfig,
+    images: &Images,
     views: &[Pose<CarmView, Carm>],
 ) -> Result<Vec<Row>, StudyError> {
-    let t = Instant::now();
-    let images = spine_images(anatomy, setup, config);
-    eprintln!("images {:.2}", t.elapsed().as_secs_f64());
     let g = detector(config);
     let factors = config.schedule.factors();
     let prep = |i: usize, view: Pose<CarmView, Carm>| {
-        PreparedImage::new(&images[i], &g, config.crop_px, &factors, config.detector_scale, view)
+        PreparedImage::new(&images.spine[i], &g, config.crop_px, &factors, config.detector_scale, view)
     };
-    let err = |workflow: &'static str| move |source| StudyError::Registration {
-        trial: setup.index,
-        workflow,
-        source,
-    };
+    let err = |w| registration_error(setup.index, w);
     let single = vec![prep(0, Pose::identity_between()).map_err(err("prepare"))?];
     let multi: Vec<PreparedImage> = views
         .iter()
@@ -306,10 +558,6 @@ pub fn spine_workflows(
         let rigid = workflows::rigid_spine(imgs, &verts, setup.spine_init, &config.schedule, setup.seed)
             .map_err(err(name_rigid))?;
         let t_rigid = t0.elapsed().as_secs_f64();
-        for l in &rigid.run.levels {
-            eprintln!("{name_rigid} level: {} it {} ev {:?} sim {:?}", l.iterations, l.evaluations, l.stop, l.shot_similarity);
-        }
-        eprintln!("{name_rigid} {t_rigid:.2}");
         let est = vec![rigid.pose; verts.len()];
         rows.push(summarise(
             name_rigid,
@@ -332,5 +580,18 @@ pub fn spine_workflows(
             last_similarity(&vbv.run),
         ));
     }
+    Ok(rows)
+}
+
+/// Runs every workflow of one trial: the device workflows first (the multi-view spine
+/// workflows use the views the multi-view device registration recovered), then the spine.
+///
+/// # Errors
+/// [`StudyError::Registration`].
+pub fn run_trial(anatomy: &Anatomy, model: &DeviceModel, config: &StudyConfig, study_seed: u64, index: usize) -> Result<Vec<Row>, StudyError> {
+    let setup = sample(anatomy, config, study_seed, index);
+    let images = simulate(anatomy, model, &setup, config);
+    let (mut rows, views) = device_workflows(model, &setup, config, &images)?;
+    rows.extend(spine_workflows(anatomy, &setup, config, &images, &views)?);
     Ok(rows)
 }
