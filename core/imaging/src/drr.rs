@@ -51,14 +51,44 @@
 //! fixed order (objects in list order, samples in ray order), so the result is bit-identical
 //! for any number of threads and equals rendering the requests one by one with [`render`].
 //!
-//! Exact shortcuts only: for each object the pixel rectangle covering the projection of its
-//! box's eight corners is computed once per request (widened by a pixel for rounding), and
-//! rays outside it are not traced (they miss the box, so they would add 0). The inner loop
-//! has no matrix product and no clamping: fixed-point coordinates advance by a precomputed
-//! increment, and the eight voxels are read as four two-element slices. There is no early
-//! ray termination (it would change results).
+//! Every shortcut is exact: it gives the same bits as the plain march written in the
+//! specification (the tests compare the two on synthetic volumes and on the example CT).
+//!
+//! * **Culling.** For each object the pixel rectangle covering the projection of its box's
+//!   eight corners is computed once per request (widened by a pixel for rounding); rays
+//!   outside it miss the box, so they are not traced.
+//! * **Set-up.** Each row computes its rays' directions once for all objects; the per-ray
+//!   clipping avoids library calls (`round_ties_even` and `floor` are replaced by exact
+//!   arithmetic equivalents for the values that occur).
+//! * **Inner loop.** Fixed-point coordinates advance by a precomputed increment; there is no
+//!   matrix product and no clamping. A [`PreparedVolume`] pads its rows to a power of two, so
+//!   the eight voxels of a cell are read from two fixed-size windows with constant offsets
+//!   (two bounds checks per sample instead of four, and no multiplication for the row).
+//! * **Two rays at once.** In dense volumes neighbouring rays of a row are marched in lockstep
+//!   (each with its own sum): the two independent chains overlap in the pipeline, and the
+//!   second ray finds the first one's cache lines in L1.
+//! * **Empty-space skipping.** A [`PreparedVolume`] whose cells are mostly empty (label-masked
+//!   vertebra crops: about 85% of cells) keeps, per cell, the Chebyshev distance to the
+//!   nearest *live* cell (one with a voxel that is not ±0; NaN counts as live), capped at 16.
+//!   A sample in a dead cell has trilinear value exactly `+0.0` (every lerp of zeros is
+//!   `+0.0`), and adding `+0.0` to the ray's `f64` sum changes nothing (the sum starts at
+//!   `+0.0` and can never become `−0.0`). So the march jumps over every sample whose cell is
+//!   provably dead: from a dead cell at distance `D` the next `⌊(D − 1) · 2³² / max|Δ|⌋`
+//!   samples (`Δ` the fixed-point increment) stay within `D − 1` cells on every axis. The
+//!   sample positions and their count are those of the plain march; only additions of `+0.0`
+//!   are left out.
+//!
+//! There is no early ray termination (it would change results).
+//!
+//! Measured with `cargo bench -p foramen-imaging --bench drr` on the 2-core development
+//! machine (see the bench's documentation for the cases): the example CT in an AP view at
+//! 384² (53 M samples) about 4× faster than the first implementation, one label-masked vertebra
+//! at 384² about 10× faster, and a registration batch (λ = 20 × 2 views × 3 vertebrae at 359²)
+//! about 10× faster.
 
-use foramen_geometry::{Carm, Frame, Pose, Voxel};
+use core::fmt;
+
+use foramen_geometry::{Carm, Ct, Frame, Pose, Voxel};
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::{IntoParallelIterator, ParallelIterator};
 
@@ -84,14 +114,209 @@ impl Default for DrrSettings {
     }
 }
 
+/// The cap of the skip distances (cells); a cell at this value is at least this far from
+/// every live cell.
+const SKIP_CAP: u8 = 16;
+
+/// A volume laid out for fast DRR rendering, built once (e.g. per vertebra crop) and rendered
+/// from any number of poses with [`DrrObject::prepared`]. It renders exactly the same bits as
+/// the [`Volume`] it was made from (see the module documentation).
+///
+/// It holds a copy of the values with each row padded to a power of two (plus one padding
+/// row), and, when at most half of the cells are live (a cell is live when one of its eight
+/// voxels is not ±0), one byte per voxel with the distance to the nearest live cell, for
+/// empty-space skipping. Preparing costs about as much as one full-volume DRR.
+#[derive(Clone)]
+pub struct PreparedVolume<S: Frame = Ct> {
+    /// Grid size.
+    dims: [usize; 3],
+    /// Voxel spacing (mm).
+    spacing: [f64; 3],
+    /// Rigid placement of the (spacing-scaled) index frame in the volume's frame.
+    frame_from_voxel: Pose<S, Voxel>,
+    /// Padded values: voxel `(i, j, k)` at `k · nxy + j · nx + i`.
+    data: Vec<f32>,
+    /// Row stride (a power of two, at least `dims[0]`).
+    nx: usize,
+    /// Slice stride, `nx · dims[1]`.
+    nxy: usize,
+    /// Per cell (at its voxel-`(i, j, k)` index) the Chebyshev distance to the nearest live
+    /// cell, capped at [`SKIP_CAP`]; `None` for dense volumes.
+    skip: Option<Vec<u8>>,
+}
+
+impl<S: Frame> fmt::Debug for PreparedVolume<S> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("PreparedVolume")
+            .field("dims", &self.dims)
+            .field("spacing", &self.spacing)
+            .field("frame_from_voxel", &self.frame_from_voxel)
+            .field("row_stride", &self.nx)
+            .field("skipping", &self.skip.is_some())
+            .finish_non_exhaustive()
+    }
+}
+
+impl<S: Frame> PreparedVolume<S> {
+    /// Prepares `volume` (copies its values into the padded layout and, for a mostly empty
+    /// volume, computes the skip distances).
+    #[must_use]
+    pub fn new(volume: &Volume<S>) -> Self {
+        let [nx, ny, nz] = volume.dims;
+        let px = nx.max(1).next_power_of_two();
+        let nxy = px * ny;
+        // One padding row and two values past the last slice, so that the fixed-size
+        // windows of any cell lie in the buffer.
+        let len = nxy * nz + px + 2;
+        let mut data = vec![0.0f32; len];
+        if nx > 0 {
+            for (dst, src) in data.chunks_mut(px).zip(volume.data.chunks(nx)) {
+                dst[..nx].copy_from_slice(src);
+            }
+        }
+        let skip = skip_distances(&data, volume.dims, px);
+        Self {
+            dims: volume.dims,
+            spacing: volume.spacing,
+            frame_from_voxel: volume.frame_from_voxel,
+            data,
+            nx: px,
+            nxy,
+            skip,
+        }
+    }
+
+    /// Grid size `[nx, ny, nz]`.
+    #[must_use]
+    pub fn dims(&self) -> [usize; 3] {
+        self.dims
+    }
+
+    /// Voxel spacing along i, j, k (mm).
+    #[must_use]
+    pub fn spacing(&self) -> [f64; 3] {
+        self.spacing
+    }
+
+    /// Rigid placement of the (spacing-scaled) index frame in the volume's frame.
+    #[must_use]
+    pub fn frame_from_voxel(&self) -> Pose<S, Voxel> {
+        self.frame_from_voxel
+    }
+
+    /// Whether rendering skips empty space (at most half of the cells are live).
+    #[must_use]
+    pub fn skips_empty_space(&self) -> bool {
+        self.skip.is_some()
+    }
+}
+
+/// The skip distances of a padded grid (`None` when more than half of the cells are live or
+/// the grid has no cell): per cell the Chebyshev distance (in cells) to the nearest live
+/// cell, capped at [`SKIP_CAP`]. Cells outside the grid (padding) are dead and never looked
+/// up.
+fn skip_distances(data: &[f32], dims: [usize; 3], px: usize) -> Option<Vec<u8>> {
+    let [nx, ny, nz] = dims;
+    if nx < 2 || ny < 2 || nz < 2 {
+        return None;
+    }
+    let (cx, cy, cz) = (nx - 1, ny - 1, nz - 1);
+    let nxy = px * ny;
+    let len = data.len();
+    let grid = nxy * nz;
+    // Live cells: a voxel that is not ±0 (NaN included), OR-ed over the cell's 2 × 2 × 2.
+    let mut live: Vec<u8> = data.iter().map(|&v| u8::from(v != 0.0)).collect();
+    or_pairs(&mut live, 1, |idx| idx % px < cx);
+    or_pairs(&mut live, px, |idx| (idx / px) % ny < cy);
+    or_pairs(&mut live, nxy, |idx| idx / nxy < cz);
+    // Only cells inside the grid count; clear the rest (padding, last row/slice/column).
+    let in_grid = |idx: usize| idx % px < cx && (idx / px) % ny < cy && idx / nxy < cz;
+    let mut count = 0usize;
+    for (idx, l) in live.iter_mut().enumerate() {
+        if *l != 0 && in_grid(idx) {
+            count += 1;
+        } else {
+            *l = 0;
+        }
+    }
+    if count * 2 > cx * cy * cz {
+        return None;
+    }
+    // Chebyshev distances by repeated 26-neighbour dilation (separable: one pass per axis).
+    let mut dist: Vec<u8> = live.iter().map(|&l| if l != 0 { 0 } else { SKIP_CAP }).collect();
+    let mut front = live;
+    let mut tmp = vec![0u8; len];
+    for r in 1..SKIP_CAP {
+        dilate(&front, &mut tmp, 1, |idx| idx % px, cx, grid);
+        dilate(&tmp, &mut front, px, |idx| (idx / px) % ny, cy, grid);
+        tmp.copy_from_slice(&front);
+        dilate(&tmp, &mut front, nxy, |idx| idx / nxy, cz, grid);
+        let mut grew = false;
+        for (d, &f) in dist.iter_mut().zip(&front) {
+            if f != 0 && *d == SKIP_CAP {
+                *d = r;
+                grew = true;
+            }
+        }
+        if !grew {
+            break;
+        }
+    }
+    Some(dist)
+}
+
+/// `v[idx] |= v[idx + stride]` for the indices where `keep(idx)` (in increasing order, so
+/// each reads the original neighbour).
+fn or_pairs(v: &mut [u8], stride: usize, keep: impl Fn(usize) -> bool) {
+    for idx in 0..v.len().saturating_sub(stride) {
+        if keep(idx) {
+            v[idx] |= v[idx + stride];
+        }
+    }
+}
+
+/// One axis of a radius-1 dilation: `out[idx] = src[idx − s] | src[idx] | src[idx + s]`
+/// over the cells `0..n` of the axis whose coordinate is `coord(idx)` (neighbours outside
+/// `0..n` are absent), for the indices of the grid proper (`< grid`; the tail is left alone).
+fn dilate(src: &[u8], out: &mut [u8], s: usize, coord: impl Fn(usize) -> usize, n: usize, grid: usize) {
+    for (idx, o) in out.iter_mut().enumerate().take(grid) {
+        let c = coord(idx);
+        let mut v = src[idx];
+        if c < n {
+            if c > 0 {
+                v |= src[idx - s];
+            }
+            if c + 1 < n {
+                v |= src[idx + s];
+            }
+        }
+        *o = v;
+    }
+}
+
+/// The values an object is rendered from: a plain [`Volume`]'s or a [`PreparedVolume`]'s.
+#[derive(Copy, Clone)]
+struct Grid<'a> {
+    /// Values, voxel `(i, j, k)` at `k · nxy + j · nx + i`.
+    data: &'a [f32],
+    /// Row stride.
+    nx: usize,
+    /// Slice stride.
+    nxy: usize,
+    /// The buffer is a prepared one (padded rows and tail).
+    padded: bool,
+    /// Skip distances, for sparse prepared volumes.
+    skip: Option<&'a [u8]>,
+}
+
 /// One object of a DRR: a volume in its own frame `S` (the CT for anatomy, the device model
 /// for the injector) placed in the view by `carm_from_volume`. The frames are checked when the
 /// object is made; afterwards only the composed `carm_from_voxel` is kept, so objects of
 /// different frames can share one list.
-#[derive(Copy, Clone, Debug)]
+#[derive(Copy, Clone)]
 pub struct DrrObject<'a> {
-    /// The values, x fastest.
-    data: &'a [f32],
+    /// The values.
+    grid: Grid<'a>,
     /// Grid size.
     dims: [usize; 3],
     /// Voxel spacing (mm).
@@ -100,12 +325,49 @@ pub struct DrrObject<'a> {
     carm_from_voxel: Pose<Carm, Voxel>,
 }
 
+impl fmt::Debug for DrrObject<'_> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("DrrObject")
+            .field("dims", &self.dims)
+            .field("spacing", &self.spacing)
+            .field("carm_from_voxel", &self.carm_from_voxel)
+            .field("prepared", &self.grid.padded)
+            .field("skipping", &self.grid.skip.is_some())
+            .finish_non_exhaustive()
+    }
+}
+
 impl<'a> DrrObject<'a> {
-    /// `volume` (in its frame `S`) seen from the view with `carm_from_volume`.
+    /// `volume` (in its frame `S`) seen from the view with `carm_from_volume`. This renders
+    /// from the volume as it is (no preparation, no empty-space skipping); for repeated
+    /// rendering use [`DrrObject::prepared`], which gives the same bits faster.
     #[must_use]
     pub fn new<S: Frame>(volume: &'a Volume<S>, carm_from_volume: Pose<Carm, S>) -> Self {
         Self {
-            data: &volume.data,
+            grid: Grid {
+                data: &volume.data,
+                nx: volume.dims[0],
+                nxy: volume.dims[0] * volume.dims[1],
+                padded: false,
+                skip: None,
+            },
+            dims: volume.dims,
+            spacing: volume.spacing,
+            carm_from_voxel: carm_from_volume * volume.frame_from_voxel,
+        }
+    }
+
+    /// A [`PreparedVolume`] (in its frame `S`) seen from the view with `carm_from_volume`.
+    #[must_use]
+    pub fn prepared<S: Frame>(volume: &'a PreparedVolume<S>, carm_from_volume: Pose<Carm, S>) -> Self {
+        Self {
+            grid: Grid {
+                data: &volume.data,
+                nx: volume.nx,
+                nxy: volume.nxy,
+                padded: true,
+                skip: volume.skip.as_deref(),
+            },
             dims: volume.dims,
             spacing: volume.spacing,
             carm_from_voxel: carm_from_volume * volume.frame_from_voxel,
@@ -190,7 +452,7 @@ pub fn render_batch(requests: &[DrrRequest<'_>], settings: &DrrSettings) -> Vec<
 /// One object prepared for one view.
 struct Object<'a> {
     /// The volume's values.
-    data: &'a [f32],
+    grid: Grid<'a>,
     /// Grid size.
     dims: [usize; 3],
     /// Index coordinates of the source.
@@ -224,7 +486,7 @@ impl<'a> Object<'a> {
             rect = pixel_rect(volume, g);
         }
         Self {
-            data: volume.data,
+            grid: volume.grid,
             dims,
             a,
             m,
@@ -234,6 +496,11 @@ impl<'a> Object<'a> {
             v1: rect.3,
             poisoned,
         }
+    }
+
+    /// Whether pixel row `v` has pixels that can see the box.
+    fn covers_row(&self, v: usize) -> bool {
+        self.u0 <= self.u1 && (self.v0..=self.v1).contains(&v)
     }
 }
 
@@ -272,54 +539,184 @@ fn pixel_rect(volume: &DrrObject<'_>, g: &CarmGeometry) -> (usize, usize, usize,
     (u0 as usize, u1 as usize, v0 as usize, v1 as usize)
 }
 
-/// Fills one image row.
+/// A pixel's ray: unit direction in `Carm` and the distance to the detector (mm).
+#[derive(Copy, Clone)]
+struct PixelRay {
+    d: Vector3<f64>,
+    t_det: f64,
+}
+
+/// Fills one image row: per object (in list order) the line integrals of the pixels that can
+/// see it are added to the row.
 fn render_row(g: &CarmGeometry, objects: &[Object<'_>], v: usize, row: &mut [f32], step: f64) {
-    for o in objects {
-        if o.poisoned {
-            row.fill(f32::NAN);
-            return;
-        }
+    if objects.iter().any(|o| o.poisoned) {
+        row.fill(f32::NAN);
+        return;
     }
     let mut umin = usize::MAX;
     let mut umax = 0;
-    for o in objects {
-        if o.u0 <= o.u1 && (o.v0..=o.v1).contains(&v) {
-            umin = umin.min(o.u0);
-            umax = umax.max(o.u1);
-        }
+    for o in objects.iter().filter(|o| o.covers_row(v)) {
+        umin = umin.min(o.u0);
+        umax = umax.max(o.u1);
     }
     if umin > umax {
         return;
     }
-    for (u, px) in row.iter_mut().enumerate().take(umax + 1).skip(umin) {
-        let p = g.detector_point(u as f64, v as f64).coords.coords;
-        let t_det = p.norm();
-        if !(t_det > 0.0 && t_det.is_finite()) {
-            continue;
-        }
-        let d = p / t_det;
-        let mut total = 0.0f32;
-        for o in objects {
-            if (o.u0..=o.u1).contains(&u) && (o.v0..=o.v1).contains(&v) {
-                total += (step * line_sum(o, &d, t_det, step)) as f32;
-            }
-        }
-        *px = total;
+    // The rays of the pixels `umin..=umax`, shared by the objects (`None`: no ray).
+    let rays: Vec<Option<PixelRay>> = (umin..=umax)
+        .map(|u| {
+            let p = g.detector_point(u as f64, v as f64).coords.coords;
+            let t_det = p.norm();
+            (t_det > 0.0 && t_det.is_finite()).then(|| PixelRay { d: p / t_det, t_det })
+        })
+        .collect();
+    for o in objects.iter().filter(|o| o.covers_row(v)) {
+        let us = o.u0..=o.u1.min(row.len() - 1);
+        let rays = &rays[o.u0 - umin..=o.u1 - umin];
+        let out = &mut row[us];
+        march_object_row(o, rays, out, step);
     }
 }
 
-/// Σ of the trilinear samples of one object along the ray `t ↦ t·d` (`0 ≤ t ≤ t_det`), not yet
-/// multiplied by the step.
-fn line_sum(o: &Object<'_>, d: &Vector3<f64>, t_det: f64, step: f64) -> f64 {
-    let b = o.m * d;
+/// [`march_row`] with the row layout of the object's grid: fixed-size windows for a prepared
+/// grid (its row stride, a power of two up to 4096, as a constant), else the plain layout.
+fn march_object_row(o: &Object<'_>, rays: &[Option<PixelRay>], out: &mut [f32], step: f64) {
+    let g = &o.grid;
+    macro_rules! pow2 {
+        ($($nx:literal => $w:literal),*) => {
+            match (g.padded, g.nx) {
+                $( (true, $nx) => march_row(Pow2::<$nx, $w> { nxy: g.nxy }, o, rays, out, step), )*
+                _ => march_row(Plain { nx: g.nx, nxy: g.nxy }, o, rays, out, step),
+            }
+        };
+    }
+    pow2!(1 => 3, 2 => 4, 4 => 6, 8 => 10, 16 => 18, 32 => 34, 64 => 66, 128 => 130, 256 => 258,
+          512 => 514, 1024 => 1026, 2048 => 2050, 4096 => 4098)
+}
+
+/// How the eight voxels of a cell are read.
+trait Rows: Copy {
+    /// Row stride.
+    fn nx(self) -> usize;
+    /// Slice stride.
+    fn nxy(self) -> usize;
+    /// The x-pairs `(v[i], v[i+1])` of rows `(j, k)`, `(j+1, k)`, `(j, k+1)`, `(j+1, k+1)` of
+    /// the cell whose voxel `(i, j, k)` is at `base`.
+    fn pairs(self, data: &[f32], base: usize) -> [[f32; 2]; 4];
+}
+
+/// A plain volume's layout: four two-element slices.
+#[derive(Copy, Clone)]
+struct Plain {
+    nx: usize,
+    nxy: usize,
+}
+
+impl Rows for Plain {
+    #[inline(always)]
+    fn nx(self) -> usize {
+        self.nx
+    }
+    #[inline(always)]
+    fn nxy(self) -> usize {
+        self.nxy
+    }
+    #[inline(always)]
+    fn pairs(self, data: &[f32], base: usize) -> [[f32; 2]; 4] {
+        let (nx, nxy) = (self.nx, self.nxy);
+        let p = |at: usize| {
+            let s = &data[at..at + 2];
+            [s[0], s[1]]
+        };
+        [p(base), p(base + nx), p(base + nxy), p(base + nxy + nx)]
+    }
+}
+
+/// A prepared layout with row stride `NX` (a constant): two windows of `W = NX + 2` values
+/// (slices `k` and `k + 1`), read at constant offsets.
+#[derive(Copy, Clone)]
+struct Pow2<const NX: usize, const W: usize> {
+    nxy: usize,
+}
+
+impl<const NX: usize, const W: usize> Rows for Pow2<NX, W> {
+    #[inline(always)]
+    fn nx(self) -> usize {
+        NX
+    }
+    #[inline(always)]
+    fn nxy(self) -> usize {
+        self.nxy
+    }
+    #[inline(always)]
+    fn pairs(self, data: &[f32], base: usize) -> [[f32; 2]; 4] {
+        let window = |at: usize| -> &[f32; W] {
+            data[at..at + W]
+                .try_into()
+                .unwrap_or_else(|_| unreachable!("a window has W values"))
+        };
+        let a = window(base);
+        let b = window(base + self.nxy);
+        [[a[0], a[1]], [a[NX], a[NX + 1]], [b[0], b[1]], [b[NX], b[NX + 1]]]
+    }
+}
+
+/// One ray through one object: the first sample and the increment in 32.32 fixed point
+/// (index units), and the number of samples.
+#[derive(Copy, Clone)]
+struct Ray {
+    pos: [i64; 3],
+    delta: [i64; 3],
+    n: usize,
+}
+
+/// Adds the object's line integrals (`step ·` the march) to `out` (the pixels `u0..=u1`, with
+/// their rays): in pairs of rays for dense grids, one ray at a time with empty-space skipping
+/// for sparse ones.
+#[inline(always)]
+fn march_row<R: Rows>(rows: R, o: &Object<'_>, rays: &[Option<PixelRay>], out: &mut [f32], step: f64) {
+    let data = o.grid.data;
+    let add = |px: &mut f32, sum: f64| *px += (step * sum) as f32;
+    if let Some(skip) = o.grid.skip {
+        for (px, r) in out.iter_mut().zip(rays) {
+            if let Some(ray) = r.and_then(|r| clip(o, &r, step)) {
+                add(px, march_sparse(rows, data, skip, &ray));
+            }
+        }
+        return;
+    }
+    let mut pending: Option<(usize, Ray)> = None;
+    for (u, r) in rays.iter().enumerate() {
+        let Some(ray) = r.and_then(|r| clip(o, &r, step)) else {
+            continue;
+        };
+        match pending.take() {
+            None => pending = Some((u, ray)),
+            Some((u_first, first)) => {
+                let (s0, s1) = march_pair(rows, data, &first, &ray);
+                add(&mut out[u_first], s0);
+                add(&mut out[u], s1);
+            }
+        }
+    }
+    if let Some((u, ray)) = pending {
+        add(&mut out[u], march_one(rows, data, ray.pos, ray.delta, ray.n, 0.0));
+    }
+}
+
+/// The ray `t ↦ t·d` (`0 ≤ t ≤ t_det`) clipped to the object's box and set up for the march;
+/// `None` when it misses (its integral is 0).
+#[inline(always)]
+fn clip(o: &Object<'_>, r: &PixelRay, step: f64) -> Option<Ray> {
+    let b = o.m * r.d;
     let a = o.a;
     let mut t0 = 0.0f64;
-    let mut t1 = t_det;
+    let mut t1 = r.t_det;
     for ax in 0..3 {
         let hi = (o.dims[ax] - 1) as f64;
         if b[ax] == 0.0 {
             if !(a[ax] >= 0.0 && a[ax] <= hi) {
-                return 0.0;
+                return None;
             }
         } else {
             let inv = 1.0 / b[ax];
@@ -330,9 +727,11 @@ fn line_sum(o: &Object<'_>, d: &Vector3<f64>, t_det: f64, step: f64) -> f64 {
         }
     }
     if t0.is_nan() || t1.is_nan() || t1 < t0 {
-        return 0.0;
+        return None;
     }
-    let n = ((t1 - t0) / step).floor() as usize + 1;
+    // `⌊(t1 − t0) / step⌋ + 1`: the quotient is not negative, so the (saturating) conversion
+    // truncates exactly as `floor` would.
+    let n = ((t1 - t0) / step) as usize + 1;
     let start = a + b * t0;
     let inc = b * step;
     // 32.32 fixed point: exact integer steps, and every sample provably inside the grid.
@@ -348,45 +747,118 @@ fn line_sum(o: &Object<'_>, d: &Vector3<f64>, t_det: f64, step: f64) -> f64 {
         pos[ax] = p0;
         delta[ax] = if p1 == p1c || last == 0 { d } else { (p1c - p0) / last };
     }
-    march(o.data, o.dims, pos, delta, n)
+    Some(Ray { pos, delta, n })
 }
 
-/// `x` in 32.32 fixed point (saturating; the callers clamp).
+/// `x` in 32.32 fixed point (saturating; the callers clamp): `x · 2³²` rounded to the nearest
+/// integer, ties to even.
+#[inline(always)]
 fn fixed(x: f64) -> i64 {
-    (x * 4_294_967_296.0).round_ties_even() as i64
+    /// `1.5 · 2⁵²`: adding and subtracting it rounds any `|y| < 2⁵¹` to an integer, ties to
+    /// even, exactly as `round_ties_even` (which is a library call without SSE4.1).
+    const ROUND: f64 = 6_755_399_441_055_744.0;
+    let y = x * 4_294_967_296.0;
+    if y.abs() < 2_251_799_813_685_248.0 {
+        ((y + ROUND) - ROUND) as i64
+    } else {
+        y.round_ties_even() as i64
+    }
 }
 
-/// Σ_{i < n} trilinear(pos + i·delta), positions in 32.32 fixed point, all of them inside
-/// `[0, n_axis − 1)` on every axis (so the cell and its far neighbours are in the grid).
-fn march(data: &[f32], dims: [usize; 3], pos: [i64; 3], delta: [i64; 3], n: usize) -> f64 {
-    const FRAC: f32 = 1.0 / 4_294_967_296.0;
-    let nx = dims[0];
-    let nxy = dims[0] * dims[1];
-    let [mut px, mut py, mut pz] = pos;
-    let [dx, dy, dz] = delta;
-    let mut sum = 0.0f64;
+/// `2⁻³²`, a fixed-point fraction's weight.
+const FRAC: f32 = 1.0 / 4_294_967_296.0;
+
+/// The trilinear sample at fixed-point position `p` (inside the grid).
+#[inline(always)]
+fn sample<R: Rows>(rows: R, data: &[f32], p: [i64; 3]) -> f32 {
+    let base = cell(rows, p);
+    let fx = (p[0] as u32) as f32 * FRAC;
+    let fy = (p[1] as u32) as f32 * FRAC;
+    let fz = (p[2] as u32) as f32 * FRAC;
+    let [p00, p10, p01, p11] = rows.pairs(data, base);
+    let c00 = p00[0] + fx * (p00[1] - p00[0]);
+    let c10 = p10[0] + fx * (p10[1] - p10[0]);
+    let c01 = p01[0] + fx * (p01[1] - p01[0]);
+    let c11 = p11[0] + fx * (p11[1] - p11[0]);
+    let c0 = c00 + fy * (c10 - c00);
+    let c1 = c01 + fy * (c11 - c01);
+    c0 + fz * (c1 - c0)
+}
+
+/// The index of the cell (its voxel `(i, j, k)`) holding fixed-point position `p`.
+#[inline(always)]
+fn cell<R: Rows>(rows: R, p: [i64; 3]) -> usize {
+    let i = (p[0] >> 32) as u32 as usize;
+    let j = (p[1] >> 32) as u32 as usize;
+    let k = (p[2] >> 32) as u32 as usize;
+    k * rows.nxy() + j * rows.nx() + i
+}
+
+/// `sum + Σ_{i < n} trilinear(pos + i·delta)`, positions in 32.32 fixed point, all of them
+/// inside `[0, n_axis − 1)` on every axis (so the cell and its far neighbours are in the grid).
+#[inline(always)]
+fn march_one<R: Rows>(rows: R, data: &[f32], pos: [i64; 3], delta: [i64; 3], n: usize, sum: f64) -> f64 {
+    let mut p = pos;
+    let mut sum = sum;
     for _ in 0..n {
-        let i = (px >> 32) as usize;
-        let j = (py >> 32) as usize;
-        let k = (pz >> 32) as usize;
-        let fx = (px as u32) as f32 * FRAC;
-        let fy = (py as u32) as f32 * FRAC;
-        let fz = (pz as u32) as f32 * FRAC;
-        px += dx;
-        py += dy;
-        pz += dz;
-        let base = k * nxy + j * nx + i;
-        let p00 = &data[base..base + 2];
-        let p10 = &data[base + nx..base + nx + 2];
-        let p01 = &data[base + nxy..base + nxy + 2];
-        let p11 = &data[base + nxy + nx..base + nxy + nx + 2];
-        let c00 = p00[0] + fx * (p00[1] - p00[0]);
-        let c10 = p10[0] + fx * (p10[1] - p10[0]);
-        let c01 = p01[0] + fx * (p01[1] - p01[0]);
-        let c11 = p11[0] + fx * (p11[1] - p11[0]);
-        let c0 = c00 + fy * (c10 - c00);
-        let c1 = c01 + fy * (c11 - c01);
-        sum += f64::from(c0 + fz * (c1 - c0));
+        sum += f64::from(sample(rows, data, p));
+        p = [p[0] + delta[0], p[1] + delta[1], p[2] + delta[2]];
+    }
+    sum
+}
+
+/// The marches of two rays, in lockstep over their common length (two independent sums),
+/// then each on its own: exactly `(march_one(a), march_one(b))`.
+#[inline(always)]
+fn march_pair<R: Rows>(rows: R, data: &[f32], a: &Ray, b: &Ray) -> (f64, f64) {
+    let m = a.n.min(b.n);
+    let (mut pa, mut pb) = (a.pos, b.pos);
+    let (da, db) = (a.delta, b.delta);
+    let (mut sa, mut sb) = (0.0f64, 0.0f64);
+    for _ in 0..m {
+        sa += f64::from(sample(rows, data, pa));
+        sb += f64::from(sample(rows, data, pb));
+        pa = [pa[0] + da[0], pa[1] + da[1], pa[2] + da[2]];
+        pb = [pb[0] + db[0], pb[1] + db[1], pb[2] + db[2]];
+    }
+    (
+        march_one(rows, data, pa, da, a.n - m, sa),
+        march_one(rows, data, pb, db, b.n - m, sb),
+    )
+}
+
+/// [`march_one`] from zero, leaving out the samples whose cells are provably dead (each of
+/// them would add exactly `+0.0`; see the module documentation).
+#[inline(always)]
+fn march_sparse<R: Rows>(rows: R, data: &[f32], skip: &[u8], ray: &Ray) -> f64 {
+    let delta = ray.delta;
+    let dmax = delta.iter().map(|d| d.unsigned_abs()).max().unwrap_or(0);
+    // Samples per cell of motion, rounded down (a hair below the exact 2³² / max|Δ|, so that
+    // `(D − 1) · per` never exceeds the exact bound); infinite for a ray that does not move.
+    let per = if dmax == 0 {
+        f64::INFINITY
+    } else {
+        4_294_967_296.0 / dmax as f64 * (1.0 - 1e-12)
+    };
+    let n = ray.n;
+    let mut p = ray.pos;
+    let mut i = 0usize;
+    let mut sum = 0.0f64;
+    while i < n {
+        let dist = skip[cell(rows, p)];
+        if dist == 0 {
+            sum += f64::from(sample(rows, data, p));
+            p = [p[0] + delta[0], p[1] + delta[1], p[2] + delta[2]];
+            i += 1;
+        } else {
+            // This sample and the next ⌊(D − 1) · 2³² / max|Δ|⌋ are in dead cells (a NaN
+            // product, 0 · ∞, converts to 0).
+            let more = (f64::from(dist - 1) * per) as usize;
+            let jump = more.saturating_add(1).min(n - i);
+            let j = jump as i64;
+            p = [p[0] + j * delta[0], p[1] + j * delta[1], p[2] + j * delta[2]];
+            i += jump;
+        }
     }
     sum
 }
