@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use foramen_geometry::{Carm, CarmView, Ct, Device, Pose, RawPose};
 use foramen_imaging::device::{DeviceDesign, DeviceModel, RasterSettings};
-use foramen_imaging::drr::{DrrObject, DrrSettings, render};
+use foramen_imaging::drr::{DrrObject, DrrSettings, PreparedVolume, render};
 use foramen_imaging::image::Image;
 use foramen_imaging::xray_io::{PixelMeaning, read_xray};
 use foramen_registration::pipeline::{PreparedImage, RunResult, Schedule};
@@ -328,16 +328,17 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
             }
             per_view.push(v.into_iter().map(|(_, p)| p.clone()).collect::<Vec<_>>());
         }
+        let prepared = PreparedVolume::new(&model.volume);
         let t = Instant::now();
         if per_view.len() == 1 {
-            let r = workflows::device(&per_view[0], &model.volume, &model.rotation_centre, inits[0], &rel, &sched, seed)
+            let r = workflows::device(&per_view[0], &prepared, &model.rotation_centre, inits[0], &rel, &sched, seed)
                 .map_err(|e| format!("device registration: {e}"))?;
             result.runs.push(metrics("joint_device", &r.run, t.elapsed().as_secs_f64()));
             device_pose = Some(r.pose);
         } else {
             let r = workflows::multi_view_device(
                 &per_view,
-                &model.volume,
+                &prepared,
                 &model.rotation_centre,
                 &inits,
                 &rel,
@@ -380,7 +381,7 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
                 by_view.push(p);
             }
         }
-        let verts: Vec<&_> = anatomy.vertebrae.iter().collect();
+        let verts = anatomy.objects();
         let t = Instant::now();
         let rigid = workflows::rigid_spine(&by_view[..1], &verts, init, &schedule, seed.wrapping_add(1))
             .map_err(|e| format!("rigid spine registration: {e}"))?;
@@ -391,7 +392,7 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
         let vbv = workflows::vertebra_by_vertebra(&by_view, &verts, &est, &vertebra, seed.wrapping_add(2))
             .map_err(|e| format!("vertebra-by-vertebra registration: {e}"))?;
         result.runs.push(metrics("vertebra_by_vertebra", &vbv.run, t.elapsed().as_secs_f64()));
-        result.vertebrae = verts.iter().zip(&vbv.pose).map(|(v, p)| (v.name.clone(), raw(p))).collect();
+        result.vertebrae = anatomy.vertebrae.iter().zip(&vbv.pose).map(|(v, p)| (v.name.clone(), raw(p))).collect();
         vert_poses = vbv.pose;
         anatomy_keep = Some(anatomy);
     }

@@ -4,7 +4,9 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
-use foramen_imaging::device::{DeviceDesign, DeviceModel, RasterSettings};
+use foramen_geometry::Device;
+use foramen_imaging::device::{DeviceDesign, RasterSettings};
+use foramen_imaging::drr::PreparedVolume;
 use foramen_imaging::image::Image;
 use foramen_imaging::xray_io::{PngScale, write_png};
 use foramen_study::StudyError;
@@ -59,7 +61,7 @@ fn raw<A: foramen_geometry::Frame, B: foramen_geometry::Frame>(p: &foramen_geome
 }
 
 /// Writes one trial as a `foramen register` problem with its truth.
-fn export(dir: &Path, anatomy: &Anatomy, model: &DeviceModel, config: &StudyConfig, args: &StudyArgs) -> Result<(), StudyError> {
+fn export(dir: &Path, anatomy: &Anatomy, model: &PreparedVolume<Device>, config: &StudyConfig, args: &StudyArgs) -> Result<(), StudyError> {
     use foramen_imaging::xray_io::{PixelMeaning, XrayImage, XrayMetadata, write_xray};
     std::fs::create_dir_all(dir).map_err(io(dir))?;
     let setup = foramen_study::trial::sample(anatomy, config, args.seed, args.export_trial);
@@ -218,13 +220,14 @@ fn run(args: &StudyArgs) -> Result<ExitCode, StudyError> {
     let model = DeviceDesign::default()
         .build(&RasterSettings::default())
         .map_err(|e| StudyError::Settings(format!("device model: {e}")))?;
+    let prepared = PreparedVolume::new(&model.volume);
     tracing::info!(
         seconds = t0.elapsed().as_secs_f64(),
         vertebrae = anatomy.vertebrae.len(),
         "anatomy and device model ready"
     );
     if let Some(dir) = &args.export {
-        export(dir, &anatomy, &model, &config, args)?;
+        export(dir, &anatomy, &prepared, &config, args)?;
         return Ok(ExitCode::SUCCESS);
     }
     let mine: Vec<usize> = (shard..args.trials).step_by(shards).collect();
@@ -243,7 +246,7 @@ fn run(args: &StudyArgs) -> Result<ExitCode, StudyError> {
     );
     let mut rows = Vec::new();
     for &i in &mine {
-        rows.extend(run_trial(&anatomy, &model, &config, args.seed, i)?);
+        rows.extend(run_trial(&anatomy, &model, &prepared, &config, args.seed, i)?);
         bar.inc(1);
     }
     bar.finish_and_clear();

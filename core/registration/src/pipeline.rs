@@ -150,7 +150,7 @@ pub struct Schedule {
 impl Schedule {
     /// The default two-level schedule: a coarse search at ds 0.125 covering the study's
     /// initial errors (10 mm, 10°) and a fine search at ds 0.25 (the paper's level, Gao's
-    /// device settings λ = 20, σ = 2.5°/2.5 mm, TolFun/TolX 0.01 tightened to 1e-4/1e-3).
+    /// device σ of 2.5°/2.5 mm narrowed to 1.5°/1.5 mm with λ = 12, TolFun 1e-4).
     #[must_use]
     pub fn standard() -> Self {
         let deg = core::f64::consts::PI / 180.0;
@@ -158,18 +158,18 @@ impl Schedule {
             levels: vec![
                 Level {
                     ds: 0.125,
-                    population: 24,
+                    population: 20,
                     sigma: [6.0 * deg, 6.0 * deg, 6.0 * deg, 6.0, 6.0, 12.0],
-                    max_iterations: 60,
+                    max_iterations: 50,
                     tol_fun: 1e-3,
                     tol_x: 1e-2,
                     margin_mm: 20.0,
                 },
                 Level {
                     ds: 0.25,
-                    population: 20,
+                    population: 12,
                     sigma: [1.5 * deg, 1.5 * deg, 1.5 * deg, 1.5, 1.5, 4.0],
-                    max_iterations: 60,
+                    max_iterations: 40,
                     tol_fun: 1e-4,
                     tol_x: 1e-2,
                     margin_mm: 6.0,
@@ -292,7 +292,19 @@ pub fn run(
         settings.tol_fun = level.tol_fun;
         settings.tol_x = level.tol_x;
         settings.seed = seed.wrapping_add(li as u64);
+        let t0 = std::time::Instant::now();
         let outcome = optimise(&problem, &settings)?;
+        tracing::debug!(
+            level = li,
+            ds = level.ds,
+            shots = problem.shots().len(),
+            generations = outcome.iterations,
+            evaluations = outcome.evaluations,
+            stop = ?outcome.stop,
+            similarity = ?outcome.shot_similarity,
+            seconds = t0.elapsed().as_secs_f64(),
+            "level done"
+        );
         for (o, d) in deltas.iter_mut().enumerate() {
             let mut xi = [0.0; 6];
             xi.copy_from_slice(&outcome.x[6 * o..6 * o + 6]);

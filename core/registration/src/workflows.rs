@@ -14,13 +14,21 @@
 //! given its view's frame type.
 
 use foramen_geometry::{Carm, CarmView, Ct, Device, Point, Pose};
-use foramen_imaging::drr::DrrObject;
-use foramen_imaging::labels::ObjectVolume;
-use foramen_imaging::volume::Volume;
+use foramen_imaging::drr::{DrrObject, PreparedVolume};
 use serde::{Deserialize, Serialize};
 
 use crate::engine::RegistrationError;
 use crate::pipeline::{Moving, PreparedImage, RunResult, Schedule, run};
+
+/// A vertebra to register: its prepared crop (in the CT frame) and its centroid, the point its
+/// rotations turn about.
+#[derive(Copy, Clone, Debug)]
+pub struct VertebraObject<'a> {
+    /// The crop, prepared for rendering.
+    pub volume: &'a PreparedVolume<Ct>,
+    /// Its centroid in the CT frame.
+    pub centroid: Point<Ct>,
+}
 
 /// A registration's typed result with its per-level outcomes.
 #[derive(Clone, Debug)]
@@ -39,7 +47,7 @@ pub struct Registered<P> {
 /// [`RegistrationError`] for inconsistent inputs or a failed level.
 pub fn device(
     images: &[PreparedImage],
-    model: &Volume<Device>,
+    model: &PreparedVolume<Device>,
     pivot: &Point<Device>,
     initial: Pose<Carm, Device>,
     relative: &[Pose<Device, Device>],
@@ -55,7 +63,7 @@ pub fn device(
         appearances: relative
             .iter()
             .enumerate()
-            .map(|(j, r)| (j, DrrObject::new(model, initial * *r)))
+            .map(|(j, r)| (j, DrrObject::prepared(model, initial * *r)))
             .collect(),
         pivot: initial.transform_point(pivot),
     };
@@ -98,7 +106,7 @@ pub struct MultiViewDevice {
 #[allow(clippy::too_many_arguments)]
 pub fn multi_view_device(
     images: &[Vec<PreparedImage>],
-    model: &Volume<Device>,
+    model: &PreparedVolume<Device>,
     pivot: &Point<Device>,
     initial: &[Pose<Carm, Device>],
     relative: &[Pose<Device, Device>],
@@ -138,10 +146,10 @@ pub fn multi_view_device(
 }
 
 /// The pivot of a set of vertebrae: the mean of their centroids, in the camera.
-fn centroid_in_camera(vertebrae: &[&ObjectVolume], poses: &[Pose<Carm, Ct>]) -> Point<Carm> {
+fn centroid_in_camera(vertebrae: &[VertebraObject<'_>], poses: &[Pose<Carm, Ct>]) -> Point<Carm> {
     let mut s = nalgebra::Vector3::zeros();
     for (v, p) in vertebrae.iter().zip(poses) {
-        s += p.transform_point(&v.centroid_frame.origin()).coords.coords;
+        s += p.transform_point(&v.centroid).coords.coords;
     }
     Point::from(nalgebra::Point3::from(s / vertebrae.len().max(1) as f64))
 }
@@ -152,7 +160,7 @@ fn centroid_in_camera(vertebrae: &[&ObjectVolume], poses: &[Pose<Carm, Ct>]) -> 
 /// [`RegistrationError`] for inconsistent inputs or a failed level.
 pub fn rigid_spine(
     images: &[PreparedImage],
-    vertebrae: &[&ObjectVolume],
+    vertebrae: &[VertebraObject<'_>],
     initial: Pose<Carm, Ct>,
     schedule: &Schedule,
     seed: u64,
@@ -163,7 +171,7 @@ pub fn rigid_spine(
     let poses = vec![initial; vertebrae.len()];
     let moving = Moving {
         appearances: (0..images.len())
-            .flat_map(|i| vertebrae.iter().map(move |v| (i, DrrObject::new(&v.volume, initial))))
+            .flat_map(|i| vertebrae.iter().map(move |v| (i, DrrObject::prepared(v.volume, initial))))
             .collect(),
         pivot: centroid_in_camera(vertebrae, &poses),
     };
@@ -192,7 +200,7 @@ pub struct VertebraSettings {
 /// [`RegistrationError`] for inconsistent inputs or a failed level.
 pub fn vertebra_by_vertebra(
     images: &[PreparedImage],
-    vertebrae: &[&ObjectVolume],
+    vertebrae: &[VertebraObject<'_>],
     initial: &[Pose<Carm, Ct>],
     settings: &VertebraSettings,
     seed: u64,
@@ -206,16 +214,16 @@ pub fn vertebra_by_vertebra(
         for m in 0..vertebrae.len() {
             let moving = Moving {
                 appearances: (0..images.len())
-                    .map(|i| (i, DrrObject::new(&vertebrae[m].volume, poses[m])))
+                    .map(|i| (i, DrrObject::prepared(vertebrae[m].volume, poses[m])))
                     .collect(),
-                pivot: poses[m].transform_point(&vertebrae[m].centroid_frame.origin()),
+                pivot: poses[m].transform_point(&vertebrae[m].centroid),
             };
             let others: Vec<DrrObject<'_>> = vertebrae
                 .iter()
                 .zip(&poses)
                 .enumerate()
                 .filter(|(i, _)| *i != m)
-                .map(|(_, (v, p))| DrrObject::new(&v.volume, *p))
+                .map(|(_, (v, p))| DrrObject::prepared(v.volume, *p))
                 .collect();
             let statics = vec![others; images.len()];
             let s = seed.wrapping_add((sweep * vertebrae.len() + m) as u64 * 10);

@@ -3,11 +3,11 @@
 
 use foramen_geometry::{Carm, CarmView, Ct, Device, Point, Pose, Voxel};
 use foramen_imaging::camera::CarmGeometry;
-use foramen_imaging::drr::{DrrObject, DrrSettings, render};
+use foramen_imaging::drr::{DrrObject, DrrSettings, PreparedVolume, render};
 use foramen_imaging::volume::Volume;
-use foramen_registration::pipeline::{Level, PreparedImage, Schedule, level_geometry};
+use foramen_registration::pipeline::{PreparedImage, Schedule, level_geometry};
 use foramen_registration::se3;
-use foramen_registration::workflows;
+use foramen_registration::workflows::{self, VertebraObject};
 use nalgebra::{UnitQuaternion, Vector3};
 
 const DEG: f64 = core::f64::consts::PI / 180.0;
@@ -90,16 +90,12 @@ fn a_single_object_is_recovered_from_one_view() {
     let s = schedule();
     let img = PreparedImage::new(&fixed, &g, 30, &s.factors(), 512.0 / 1536.0, Pose::identity_between()).unwrap();
     let init = perturb(truth, [4.0, -5.0, 3.0], [3.0, -2.0, 5.0]);
-    let obj = foramen_imaging::labels::ObjectVolume {
-        name: "phantom".into(),
-        label: 1,
-        volume: vol.clone(),
-        crop_origin: [0; 3],
-        centroid_frame: Pose::identity_between(),
-        principal_sd_mm: [1.0; 3],
-        voxel_count: 1,
+    let prepared = PreparedVolume::new(&vol);
+    let obj = VertebraObject {
+        volume: &prepared,
+        centroid: Point::origin(),
     };
-    let r = workflows::rigid_spine(&[img], &[&obj], init, &s, 7).unwrap();
+    let r = workflows::rigid_spine(&[img], &[obj], init, &s, 7).unwrap();
     let (t0, r0) = error(&truth, &init);
     let (t, a) = error(&truth, &r.pose);
     println!("single view: {t0:.2} mm {r0:.2}° → {t:.3} mm {a:.3}°");
@@ -107,7 +103,7 @@ fn a_single_object_is_recovered_from_one_view() {
     assert!(t < 2.0 && a < 1.0, "{t} mm {a}°");
     // Deterministic: the same seed gives the same bits.
     let img2 = PreparedImage::new(&fixed, &g, 30, &s.factors(), 512.0 / 1536.0, Pose::identity_between()).unwrap();
-    let r2 = workflows::rigid_spine(&[img2], &[&obj], init, &s, 7).unwrap();
+    let r2 = workflows::rigid_spine(&[img2], &[obj], init, &s, 7).unwrap();
     assert_eq!(r.pose.to_raw(), r2.pose.to_raw());
 }
 
@@ -155,7 +151,8 @@ fn the_multi_view_device_registration_recovers_the_views_and_the_device() {
             perturb(t, [3.0, -4.0 + k as f64, 2.0], [2.0, 3.0, -4.0])
         })
         .collect();
-    let r = workflows::multi_view_device(&images, &model, &pivot, &init, &configs, &s, &refine, 3).unwrap();
+    let prepared = PreparedVolume::new(&model);
+    let r = workflows::multi_view_device(&images, &prepared, &pivot, &init, &configs, &s, &refine, 3).unwrap();
     let (t, a) = error(&truth, &r.device);
     println!("multi-view device: {t:.3} mm {a:.3}°");
     assert!(t < 0.5 && a < 0.5, "{t} mm {a}°");
@@ -164,5 +161,4 @@ fn the_multi_view_device_registration_recovers_the_views_and_the_device() {
         println!("view {k}: {dt:.3} mm {:.3}°", dr / DEG);
         assert!(dt < 3.0 && dr < 1.0 * DEG, "view {k}: {dt} mm, {dr} rad");
     }
-    let _ = Level::clone(&s.levels[0]);
 }

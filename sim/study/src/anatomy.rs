@@ -5,7 +5,9 @@
 use std::path::{Path, PathBuf};
 
 use foramen_imaging::labels::{EXAMPLE_CT_VERTEBRAE, HuToMu, LabelTable, LabelVolume, ObjectVolume, extract_objects};
+use foramen_imaging::drr::PreparedVolume;
 use foramen_imaging::nifti::read_nifti;
+use foramen_registration::workflows::VertebraObject;
 use foramen_imaging::volume::Volume;
 use foramen_imaging::xray::soft_tissue_background;
 
@@ -23,6 +25,10 @@ pub struct Anatomy {
     pub background: Volume,
     /// The vertebrae, superior to inferior.
     pub vertebrae: Vec<ObjectVolume>,
+    /// The background prepared for rendering.
+    pub prepared_background: PreparedVolume,
+    /// The vertebra crops prepared for rendering, in order.
+    pub prepared: Vec<PreparedVolume>,
 }
 
 /// The default location of the example CT (`scripts/fetch-ct.sh` puts it there), overridden by
@@ -56,10 +62,27 @@ impl Anatomy {
             .map_err(|e| StudyError::Ct(format!("{}: {e}", mask_path.display())))?;
         let background = soft_tissue_background(&mu, &labels, &names)
             .map_err(|e| StudyError::Ct(format!("{}: {e}", mask_path.display())))?;
+        let prepared_background = PreparedVolume::new(&background);
+        let prepared = vertebrae.iter().map(|v| PreparedVolume::new(&v.volume)).collect();
         Ok(Self {
             dir: dir.to_path_buf(),
             background,
             vertebrae,
+            prepared_background,
+            prepared,
         })
+    }
+
+    /// The vertebrae as registration objects.
+    #[must_use]
+    pub fn objects(&self) -> Vec<VertebraObject<'_>> {
+        self.vertebrae
+            .iter()
+            .zip(&self.prepared)
+            .map(|(v, p)| VertebraObject {
+                volume: p,
+                centroid: v.centroid_frame.origin(),
+            })
+            .collect()
     }
 }

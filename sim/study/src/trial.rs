@@ -5,7 +5,7 @@ use std::time::Instant;
 use foramen_geometry::{Carm, CarmView, Ct, Device, Point, Pose, Vertebra};
 use foramen_imaging::camera::CarmGeometry;
 use foramen_imaging::device::DeviceModel;
-use foramen_imaging::drr::{DrrObject, DrrRequest, DrrSettings, render_batch};
+use foramen_imaging::drr::{DrrObject, DrrRequest, DrrSettings, PreparedVolume, render_batch};
 use foramen_imaging::image::Image;
 use foramen_imaging::xray::{SpineDeformation, XrayOutput, XraySettings, expose, random_spine_deformation};
 use foramen_registration::preprocess::log_transform;
@@ -42,6 +42,8 @@ pub struct StudyConfig {
     pub schedule: Schedule,
     /// Vertebra-by-vertebra settings.
     pub vertebra: VertebraSettings,
+    /// Rigid spine schedule.
+    pub rigid_spine: Schedule,
     /// The border crop at full resolution (px; xreg 50).
     pub crop_px: usize,
     /// Photons per pixel of the simulated exposures at full resolution (`None`: noise-free
@@ -61,9 +63,13 @@ pub struct StudyConfig {
 
 impl Default for StudyConfig {
     fn default() -> Self {
-        let mut fine = Schedule::standard();
-        // Vertebra-by-vertebra starts from the rigid spine: a local search.
-        fine.levels.remove(0);
+        let std = Schedule::standard();
+        // Vertebra-by-vertebra starts from the rigid spine: a local search, coarse then fine.
+        let mut local = std.clone();
+        local.levels[0].sigma = [3.0 * DEG, 3.0 * DEG, 3.0 * DEG, 3.0, 3.0, 6.0];
+        local.levels[0].margin_mm = 10.0;
+        local.levels[0].population = 12;
+        local.levels[0].max_iterations = 40;
         Self {
             detector_scale: 0.5,
             source_to_iso_mm: 700.0,
@@ -73,8 +79,14 @@ impl Default for StudyConfig {
             side_view_deg: [20.0, 25.0],
             schedule: Schedule::standard(),
             vertebra: VertebraSettings {
-                schedule: fine,
+                schedule: local,
                 sweeps: 1,
+            },
+            rigid_spine: {
+                // An initialisation for vertebra-by-vertebra: the coarse level suffices.
+                let mut s = std.clone();
+                s.levels.truncate(1);
+                s
             },
             crop_px: 50,
             photons_per_pixel: Some(2000.0),
@@ -249,9 +261,9 @@ pub fn spine_images(anatomy: &Anatomy, setup: &Setup, config: &StudyConfig) -> V
         .views
         .iter()
         .map(|view| {
-            let mut o = vec![DrrObject::new(&anatomy.background, setup.spine).in_view(view)];
-            for (v, p) in anatomy.vertebrae.iter().zip(&setup.vertebrae) {
-                o.push(DrrObject::new(&v.volume, *p).in_view(view));
+            let mut o = vec![DrrObject::prepared(&anatomy.prepared_background, setup.spine).in_view(view)];
+            for (v, p) in anatomy.prepared.iter().zip(&setup.vertebrae) {
+                o.push(DrrObject::prepared(v, *p).in_view(view));
             }
             o
         })
@@ -310,6 +322,14 @@ fn vertebra_errors(anatomy: &Anatomy, truth: &[Pose<Carm, Ct>], est: &[Pose<Carm
 
 fn summarise(workflow: &str, setup: &Setup, errs: &[(f64, f64)], init: &[(f64, f64)], seconds: f64, sim: f64) -> Row {
     let n = errs.len().max(1) as f64;
+    tracing::info!(
+        trial = setup.index,
+        workflow,
+        trans_mm = errs.iter().map(|e| e.0).sum::<f64>() / n,
+        rot_deg = errs.iter().map(|e| e.1).sum::<f64>() / n,
+        seconds,
+        "workflow done"
+    );
     Row {
         workflow: workflow.to_string(),
         trial: setup.index,
@@ -331,8 +351,8 @@ fn last_similarity(r: &foramen_registration::pipeline::RunResult) -> f64 {
     })
 }
 
-/// The DRR step used for the device, in simulation and registration (mm): half its voxel.
-pub const DEVICE_STEP_MM: f64 = 0.25;
+/// The DRR step used for the device's registration (mm); its simulation uses half of it.
+pub const DEVICE_STEP_MM: f64 = 0.5;
 
 /// Exposes line integrals as the C-arm would (photon counts with Poisson noise, at the
 /// binned pixel's photon budget) and log-transforms them as the registration's preprocessing
@@ -367,7 +387,7 @@ pub struct Images {
 /// Simulates the trial's X-rays: per view the spine alone, then the device in each
 /// configuration over the same anatomy.
 #[must_use]
-pub fn simulate(anatomy: &Anatomy, model: &DeviceModel, setup: &Setup, config: &StudyConfig) -> Images {
+pub fn simulate(anatomy: &Anatomy, model: &PreparedVolume<Device>, setup: &Setup, config: &StudyConfig) -> Images {
     let g = detector(config);
     let anatomy_li = spine_images(anatomy, setup, config);
     let dev_objects: Vec<Vec<DrrObject<'_>>> = setup
@@ -377,7 +397,7 @@ pub fn simulate(anatomy: &Anatomy, model: &DeviceModel, setup: &Setup, config: &
             setup
                 .configs
                 .iter()
-                .map(move |c| vec![DrrObject::new(&model.volume, setup.device * *c).in_view(v)])
+                .map(move |c| vec![DrrObject::prepared(model, setup.device * *c).in_view(v)])
         })
         .collect();
     let requests: Vec<DrrRequest<'_>> = dev_objects
@@ -387,7 +407,7 @@ pub fn simulate(anatomy: &Anatomy, model: &DeviceModel, setup: &Setup, config: &
             objects: o,
         })
         .collect();
-    let dev_li = render_batch(&requests, &DrrSettings { step_mm: DEVICE_STEP_MM });
+    let dev_li = render_batch(&requests, &DrrSettings { step_mm: 0.5 * DEVICE_STEP_MM });
     let nj = setup.configs.len();
     let spine = anatomy_li
         .iter()
@@ -432,6 +452,7 @@ fn device_error(truth: &Pose<Carm, Device>, est: &Pose<Carm, Device>) -> (f64, f
 /// [`StudyError::Registration`].
 pub fn device_workflows(
     model: &DeviceModel,
+    prepared: &PreparedVolume<Device>,
     setup: &Setup,
     config: &StudyConfig,
     images: &Images,
@@ -459,7 +480,7 @@ pub fn device_workflows(
     let t = Instant::now();
     let single = workflows::device(
         &per_view[0][..1],
-        &model.volume,
+        prepared,
         &model.rotation_centre,
         init0,
         &setup.configs[..1],
@@ -479,7 +500,7 @@ pub fn device_workflows(
     let t = Instant::now();
     let joint = workflows::device(
         &per_view[0],
-        &model.volume,
+        prepared,
         &model.rotation_centre,
         init0,
         &setup.configs,
@@ -499,7 +520,7 @@ pub fn device_workflows(
     let t = Instant::now();
     let multi = workflows::multi_view_device(
         &per_view,
-        &model.volume,
+        prepared,
         &model.rotation_centre,
         &setup.device_init,
         &setup.configs,
@@ -546,7 +567,7 @@ pub fn spine_workflows(
         .map(|(i, v)| prep(i, *v))
         .collect::<Result<_, _>>()
         .map_err(err("prepare"))?;
-    let verts: Vec<&_> = anatomy.vertebrae.iter().collect();
+    let verts = anatomy.objects();
     let init = vec![setup.spine_init; verts.len()];
     let init_err = vertebra_errors(anatomy, &setup.vertebrae, &init);
     let mut rows = Vec::new();
@@ -555,7 +576,7 @@ pub fn spine_workflows(
         ("multi_view_rigid_spine", "multi_view_vertebra", &multi),
     ] {
         let t0 = Instant::now();
-        let rigid = workflows::rigid_spine(imgs, &verts, setup.spine_init, &config.schedule, setup.seed)
+        let rigid = workflows::rigid_spine(imgs, &verts, setup.spine_init, &config.rigid_spine, setup.seed)
             .map_err(err(name_rigid))?;
         let t_rigid = t0.elapsed().as_secs_f64();
         let est = vec![rigid.pose; verts.len()];
@@ -588,10 +609,17 @@ pub fn spine_workflows(
 ///
 /// # Errors
 /// [`StudyError::Registration`].
-pub fn run_trial(anatomy: &Anatomy, model: &DeviceModel, config: &StudyConfig, study_seed: u64, index: usize) -> Result<Vec<Row>, StudyError> {
+pub fn run_trial(
+    anatomy: &Anatomy,
+    model: &DeviceModel,
+    prepared: &PreparedVolume<Device>,
+    config: &StudyConfig,
+    study_seed: u64,
+    index: usize,
+) -> Result<Vec<Row>, StudyError> {
     let setup = sample(anatomy, config, study_seed, index);
-    let images = simulate(anatomy, model, &setup, config);
-    let (mut rows, views) = device_workflows(model, &setup, config, &images)?;
+    let images = simulate(anatomy, prepared, &setup, config);
+    let (mut rows, views) = device_workflows(model, prepared, &setup, config, &images)?;
     rows.extend(spine_workflows(anatomy, &setup, config, &images, &views)?);
     Ok(rows)
 }
