@@ -1,6 +1,7 @@
 //! DRR rendering time.
 //!
-//! Synthetic cases (always run):
+//! Every case renders [`PreparedVolume`]s (prepared once, outside the timing) unless its name
+//! ends in `_plain` (the `Volume` as it is). Synthetic cases (always run):
 //!
 //! * `drr/full_volume_384`: a synthetic CT the size of the example (512 × 512 × 133 voxels at
 //!   0.703 × 0.703 × 2.5 mm, a smooth fixed pattern of attenuation-like values), centred 600 mm
@@ -16,6 +17,9 @@
 //! * `drr/ct_full_384`: the whole CT in an AP view, its centre 600 mm from the source, 384².
 //! * `drr/ct_vertebra_384`: the label-masked L1 crop (`extract_objects`, 5 mm margin, about
 //!   89% zeros) in an AP view centred on it, 384².
+//! * `drr/ct_full_384_plain`, `drr/ct_vertebra_384_plain`: the same from the plain volumes.
+//! * `drr/ct_prepare_full`, `drr/ct_prepare_vertebra`: `PreparedVolume::new` of the CT and of
+//!   the L1 crop.
 //! * `drr/ct_batch_20x2x3_359` and `drr/ct_batch_20x2x3_180`: one `render_batch` of
 //!   λ = 20 poses × 2 views (AP and a 20° orbit, centred on L1) of T12, L1 and L2 (each
 //!   request sums the three crops, each with its own perturbed pose: up to 2°, 2 mm), at
@@ -34,7 +38,7 @@ use criterion::{Criterion, criterion_group, criterion_main};
 use foramen_geometry::{Carm, Ct, Point, Pose};
 use foramen_imaging::CarmGeometry;
 use foramen_imaging::Volume;
-use foramen_imaging::drr::{DrrObject, DrrRequest, DrrSettings, render, render_batch};
+use foramen_imaging::drr::{DrrObject, DrrRequest, DrrSettings, PreparedVolume, render, render_batch};
 use foramen_imaging::labels::{HuToMu, LabelTable, LabelVolume, ObjectVolume, extract_objects};
 use foramen_imaging::nifti::read_nifti;
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
@@ -94,10 +98,12 @@ fn example_ct() -> Option<(Volume, Vec<ObjectVolume>)> {
     };
     let ct = read_nifti(dir.join("cxr.nii.gz")).expect("example CT");
     let table = LabelTable::read_csv(dir.join("structures.csv")).expect("structures.csv");
-    let mask = LabelVolume::read_nifti(dir.join("mask.nii.gz")).expect("mask").with_table(table);
+    let mask = LabelVolume::read_nifti(dir.join("mask.nii.gz"))
+        .expect("mask")
+        .with_table(table);
     let mu = HuToMu::default().apply(&ct);
-    let objects = extract_objects(&mu, &mask, &["vertebrae_T12", "vertebrae_L1", "vertebrae_L2"], 5.0)
-        .expect("vertebrae");
+    let objects =
+        extract_objects(&mu, &mask, &["vertebrae_T12", "vertebrae_L1", "vertebrae_L2"], 5.0).expect("vertebrae");
     Some((mu, objects))
 }
 
@@ -122,17 +128,19 @@ fn bench(c: &mut Criterion) {
 
     let mut group = c.benchmark_group("drr");
     group.sample_size(20);
-    let objects = [DrrObject::new(&full, ap_pose(&full, 0.0))];
+    let full_p = PreparedVolume::new(&full);
+    let vert_p = PreparedVolume::new(&vert);
+    let objects = [DrrObject::prepared(&full_p, ap_pose(&full, 0.0))];
     group.bench_function("full_volume_384", |b| {
         b.iter(|| black_box(render(&g, black_box(&objects), &settings)))
     });
-    let objects = [DrrObject::new(&vert, ap_pose(&vert, 0.0))];
+    let objects = [DrrObject::prepared(&vert_p, ap_pose(&vert, 0.0))];
     group.bench_function("vertebra_384", |b| {
         b.iter(|| black_box(render(&g, black_box(&objects), &settings)))
     });
 
     let per: Vec<[DrrObject<'_>; 1]> = (0..16)
-        .map(|i| [DrrObject::new(&vert, ap_pose(&vert, 0.01 * i as f64))])
+        .map(|i| [DrrObject::prepared(&vert_p, ap_pose(&vert, 0.01 * i as f64))])
         .collect();
     let requests: Vec<DrrRequest<'_>> = per
         .iter()
@@ -144,17 +152,34 @@ fn bench(c: &mut Criterion) {
     group.bench_function("batch_8x2_vertebra_384", |b| {
         b.iter(|| black_box(render_batch(black_box(&requests), &settings)))
     });
-    drop(full);
+    drop((full, full_p));
 
     if let Some((mu, crops)) = example_ct() {
-        let objects = [DrrObject::new(&mu, ap_pose(&mu, 0.0))];
+        let mu_p = PreparedVolume::new(&mu);
+        let objects = [DrrObject::prepared(&mu_p, ap_pose(&mu, 0.0))];
         group.bench_function("ct_full_384", |b| {
             b.iter(|| black_box(render(&g, black_box(&objects), &settings)))
         });
+        let objects = [DrrObject::new(&mu, ap_pose(&mu, 0.0))];
+        group.bench_function("ct_full_384_plain", |b| {
+            b.iter(|| black_box(render(&g, black_box(&objects), &settings)))
+        });
+        group.bench_function("ct_prepare_full", |b| {
+            b.iter(|| black_box(PreparedVolume::new(black_box(&mu))))
+        });
+        drop(mu_p);
         let l1 = &crops[1].volume;
-        let objects = [DrrObject::new(l1, ap_pose(l1, 0.0))];
+        let prepared: Vec<PreparedVolume> = crops.iter().map(|c| PreparedVolume::new(&c.volume)).collect();
+        let objects = [DrrObject::prepared(&prepared[1], ap_pose(l1, 0.0))];
         group.bench_function("ct_vertebra_384", |b| {
             b.iter(|| black_box(render(&g, black_box(&objects), &settings)))
+        });
+        let objects = [DrrObject::new(l1, ap_pose(l1, 0.0))];
+        group.bench_function("ct_vertebra_384_plain", |b| {
+            b.iter(|| black_box(render(&g, black_box(&objects), &settings)))
+        });
+        group.bench_function("ct_prepare_vertebra", |b| {
+            b.iter(|| black_box(PreparedVolume::new(black_box(l1))))
         });
 
         // λ = 20 poses × 2 views × 3 vertebrae, centred on L1.
@@ -162,12 +187,12 @@ fn bench(c: &mut Criterion) {
         let views = [ap_pose_at(pivot, 0.0), ap_pose_at(pivot, 20f64.to_radians())];
         let per: Vec<Vec<DrrObject<'_>>> = (0..20)
             .flat_map(|i| {
-                let crops = &crops;
+                let prepared = &prepared;
                 views.iter().map(move |&view| {
-                    crops
+                    prepared
                         .iter()
                         .enumerate()
-                        .map(|(o, crop)| DrrObject::new(&crop.volume, perturbed(view, pivot, i, o)))
+                        .map(|(o, crop)| DrrObject::prepared(crop, perturbed(view, pivot, i, o)))
                         .collect()
                 })
             })

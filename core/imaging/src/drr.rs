@@ -90,7 +90,7 @@ use core::fmt;
 
 use foramen_geometry::{Carm, Ct, Frame, Pose, Voxel};
 use nalgebra::{Matrix3, Vector3};
-use rayon::prelude::{IntoParallelIterator, ParallelIterator};
+use rayon::prelude::{IntoParallelIterator, IntoParallelRefIterator, ParallelIterator};
 
 use crate::camera::CarmGeometry;
 use crate::image::Image;
@@ -118,6 +118,9 @@ impl Default for DrrSettings {
 /// every live cell.
 const SKIP_CAP: u8 = 16;
 
+/// The largest side of a square prepared layout (the row strides that are instantiated).
+const MAX_SIDE: usize = 4096;
+
 /// A volume laid out for fast DRR rendering, built once (e.g. per vertebra crop) and rendered
 /// from any number of poses with [`DrrObject::prepared`]. It renders exactly the same bits as
 /// the [`Volume`] it was made from (see the module documentation).
@@ -136,13 +139,85 @@ pub struct PreparedVolume<S: Frame = Ct> {
     frame_from_voxel: Pose<S, Voxel>,
     /// Padded values: voxel `(i, j, k)` at `k · nxy + j · nx + i`.
     data: Vec<f32>,
-    /// Row stride (a power of two, at least `dims[0]`).
+    /// Row stride.
     nx: usize,
-    /// Slice stride, `nx · dims[1]`.
+    /// Slice stride.
     nxy: usize,
+    /// The slices are square with a power-of-two side (`nxy = nx²`).
+    square: bool,
+    /// Empty-space skipping data; `None` for dense volumes.
+    skip: Option<Skip>,
+}
+
+/// What empty-space skipping needs.
+#[derive(Clone)]
+struct Skip {
     /// Per cell (at its voxel-`(i, j, k)` index) the Chebyshev distance to the nearest live
-    /// cell, capped at [`SKIP_CAP`]; `None` for dense volumes.
-    skip: Option<Vec<u8>>,
+    /// cell, capped at [`SKIP_CAP`].
+    dist: Vec<u8>,
+    /// Per axis, the live extent of the cell columns along it.
+    columns: [Columns; 3],
+    /// Which bricks of cells hold a live cell.
+    bricks: Bricks,
+}
+
+/// A coarse grid of bricks of cells (about 4 mm a side) and which of them hold a live cell;
+/// a ray whose pixel is outside the projections of all live bricks has no live sample.
+#[derive(Clone)]
+struct Bricks {
+    /// Cells per brick along each axis.
+    size: [usize; 3],
+    /// Bricks along each axis.
+    n: [usize; 3],
+    /// Live bricks, x fastest.
+    live: Vec<bool>,
+}
+
+/// Block width of [`Columns`] along its first axis.
+const COLUMN_BLOCK: usize = 8;
+
+/// For one axis `a`, over the cell columns along it (indexed by the two other axes `b < c`,
+/// `b` in blocks of [`COLUMN_BLOCK`]): the smallest and largest `a` of a live cell in the
+/// block's columns (`lo > hi` when there is none).
+#[derive(Clone)]
+struct Columns {
+    /// Blocks along `b`.
+    nb: usize,
+    /// Cells along `c`.
+    nc: usize,
+    /// `(lo, hi)` at `c · nb + b / COLUMN_BLOCK`.
+    extent: Vec<(u32, u32)>,
+}
+
+impl Columns {
+    fn new(nb_cells: usize, nc: usize) -> Self {
+        let nb = nb_cells.div_ceil(COLUMN_BLOCK);
+        Self {
+            nb,
+            nc,
+            extent: vec![(u32::MAX, 0); nb * nc],
+        }
+    }
+
+    fn add(&mut self, b: usize, c: usize, a: u32) {
+        let e = &mut self.extent[c * self.nb + b / COLUMN_BLOCK];
+        e.0 = e.0.min(a);
+        e.1 = e.1.max(a);
+    }
+
+    /// The extent along `a` of the live cells in the columns `b0..=b1` × `c0..=c1` (clamped
+    /// to the grid); `None` when there is none.
+    fn extent(&self, b: (usize, usize), c: (usize, usize)) -> Option<(u32, u32)> {
+        let (mut lo, mut hi) = (u32::MAX, 0);
+        let (b0, b1) = (b.0 / COLUMN_BLOCK, (b.1 / COLUMN_BLOCK).min(self.nb - 1));
+        for cc in c.0..=c.1.min(self.nc - 1) {
+            for e in &self.extent[cc * self.nb + b0..=cc * self.nb + b1] {
+                lo = lo.min(e.0);
+                hi = hi.max(e.1);
+            }
+        }
+        (lo <= hi).then_some((lo, hi))
+    }
 }
 
 impl<S: Frame> fmt::Debug for PreparedVolume<S> {
@@ -163,18 +238,23 @@ impl<S: Frame> PreparedVolume<S> {
     #[must_use]
     pub fn new(volume: &Volume<S>) -> Self {
         let [nx, ny, nz] = volume.dims;
-        let px = nx.max(1).next_power_of_two();
-        let nxy = px * ny;
-        // One padding row and two values past the last slice, so that the fixed-size
-        // windows of any cell lie in the buffer.
-        let len = nxy * nz + px + 2;
+        // Square slices of a power-of-two side (rows and slices at constant strides) unless
+        // that would more than quadruple a large volume; else the volume's own layout.
+        let side = nx.max(ny).max(1).next_power_of_two();
+        let square = side <= MAX_SIDE && side * side * nz <= 4 * nx * ny * nz + (1 << 24);
+        let (px, py) = if square { (side, side) } else { (nx, ny) };
+        let nxy = px * py;
+        // Past the last slice, room for the fixed-size window of any cell.
+        let len = nxy * nz + if square { nxy + px + 2 } else { 0 };
         let mut data = vec![0.0f32; len];
-        if nx > 0 {
-            for (dst, src) in data.chunks_mut(px).zip(volume.data.chunks(nx)) {
-                dst[..nx].copy_from_slice(src);
+        if nx > 0 && ny > 0 {
+            for (dst, src) in data.chunks_mut(nxy).zip(volume.data.chunks(nx * ny)) {
+                for (d, s) in dst.chunks_mut(px).zip(src.chunks(nx)) {
+                    d[..nx].copy_from_slice(s);
+                }
             }
         }
-        let skip = skip_distances(&data, volume.dims, px);
+        let skip = skip_data(&data, volume.dims, volume.spacing, px, py);
         Self {
             dims: volume.dims,
             spacing: volume.spacing,
@@ -182,6 +262,7 @@ impl<S: Frame> PreparedVolume<S> {
             data,
             nx: px,
             nxy,
+            square,
             skip,
         }
     }
@@ -211,46 +292,82 @@ impl<S: Frame> PreparedVolume<S> {
     }
 }
 
-/// The skip distances of a padded grid (`None` when more than half of the cells are live or
+/// The skipping data of a padded grid (`None` when more than half of the cells are live or
 /// the grid has no cell): per cell the Chebyshev distance (in cells) to the nearest live
-/// cell, capped at [`SKIP_CAP`]. Cells outside the grid (padding) are dead and never looked
-/// up.
-fn skip_distances(data: &[f32], dims: [usize; 3], px: usize) -> Option<Vec<u8>> {
+/// cell, capped at [`SKIP_CAP`], and the column extents. Cells outside the grid (padding,
+/// the last column, row and slice) are dead and never looked up.
+fn skip_data(data: &[f32], dims: [usize; 3], spacing: [f64; 3], px: usize, py: usize) -> Option<Skip> {
     let [nx, ny, nz] = dims;
-    if nx < 2 || ny < 2 || nz < 2 {
+    // (Beyond 2²⁰ cells on an axis the span computation would not be exact in f64.)
+    if nx < 2 || ny < 2 || nz < 2 || dims.iter().any(|&n| n > 1 << 20) {
         return None;
     }
     let (cx, cy, cz) = (nx - 1, ny - 1, nz - 1);
-    let nxy = px * ny;
-    let len = data.len();
+    let nxy = px * py;
     let grid = nxy * nz;
     // Live cells: a voxel that is not ±0 (NaN included), OR-ed over the cell's 2 × 2 × 2.
-    let mut live: Vec<u8> = data.iter().map(|&v| u8::from(v != 0.0)).collect();
-    or_pairs(&mut live, 1, |idx| idx % px < cx);
-    or_pairs(&mut live, px, |idx| (idx / px) % ny < cy);
-    or_pairs(&mut live, nxy, |idx| idx / nxy < cz);
-    // Only cells inside the grid count; clear the rest (padding, last row/slice/column).
-    let in_grid = |idx: usize| idx % px < cx && (idx / px) % ny < cy && idx / nxy < cz;
-    let mut count = 0usize;
-    for (idx, l) in live.iter_mut().enumerate() {
-        if *l != 0 && in_grid(idx) {
-            count += 1;
-        } else {
-            *l = 0;
+    let mut live: Vec<u8> = data[..grid].iter().map(|&v| u8::from(v != 0.0)).collect();
+    for row in live.chunks_mut(px) {
+        for i in 0..cx {
+            row[i] |= row[i + 1];
         }
+        row[cx..].fill(0);
     }
+    for slice in live.chunks_mut(nxy) {
+        or_next(slice, px, cy);
+    }
+    or_next(&mut live, nxy, cz);
+    let count = live.iter().filter(|&&l| l != 0).count();
     if count * 2 > cx * cy * cz {
         return None;
     }
+    // Column extents: along x over (y, z), along y over (x, z), along z over (x, y); bricks.
+    let mut columns = [Columns::new(cy, cz), Columns::new(cx, cz), Columns::new(cx, cy)];
+    let size: [usize; 3] = core::array::from_fn(|a| ((4.0 / spacing[a]).round() as usize).clamp(1, 16));
+    let nb: [usize; 3] = core::array::from_fn(|a| [cx, cy, cz][a].div_ceil(size[a]));
+    let mut bricks = Bricks {
+        size,
+        n: nb,
+        live: vec![false; nb[0] * nb[1] * nb[2]],
+    };
+    for k in 0..cz {
+        for j in 0..cy {
+            let row = &live[k * nxy + j * px..][..cx];
+            for (i, _) in row.iter().enumerate().filter(|(_, l)| **l != 0) {
+                columns[0].add(j, k, i as u32);
+                columns[1].add(i, k, j as u32);
+                columns[2].add(i, j, k as u32);
+                let b = ((k / size[2]) * nb[1] + j / size[1]) * nb[0] + i / size[0];
+                bricks.live[b] = true;
+            }
+        }
+    }
     // Chebyshev distances by repeated 26-neighbour dilation (separable: one pass per axis).
-    let mut dist: Vec<u8> = live.iter().map(|&l| if l != 0 { 0 } else { SKIP_CAP }).collect();
+    let mut dist = vec![SKIP_CAP; data.len()];
+    for (d, &l) in dist.iter_mut().zip(&live) {
+        if l != 0 {
+            *d = 0;
+        }
+    }
     let mut front = live;
-    let mut tmp = vec![0u8; len];
+    let mut tmp = vec![0u8; grid];
     for r in 1..SKIP_CAP {
-        dilate(&front, &mut tmp, 1, |idx| idx % px, cx, grid);
-        dilate(&tmp, &mut front, px, |idx| (idx / px) % ny, cy, grid);
+        for (src, out) in front.chunks(px).zip(tmp.chunks_mut(px)) {
+            out.copy_from_slice(src);
+            for i in 0..cx {
+                if i > 0 {
+                    out[i] |= src[i - 1];
+                }
+                if i + 1 < cx {
+                    out[i] |= src[i + 1];
+                }
+            }
+        }
+        for (src, out) in tmp.chunks(nxy).zip(front.chunks_mut(nxy)) {
+            dilate_blocks(src, out, px, cy);
+        }
         tmp.copy_from_slice(&front);
-        dilate(&tmp, &mut front, nxy, |idx| idx / nxy, cz, grid);
+        dilate_blocks(&tmp, &mut front, nxy, cz);
         let mut grew = false;
         for (d, &f) in dist.iter_mut().zip(&front) {
             if f != 0 && *d == SKIP_CAP {
@@ -262,35 +379,38 @@ fn skip_distances(data: &[f32], dims: [usize; 3], px: usize) -> Option<Vec<u8>> 
             break;
         }
     }
-    Some(dist)
+    Some(Skip { dist, columns, bricks })
 }
 
-/// `v[idx] |= v[idx + stride]` for the indices where `keep(idx)` (in increasing order, so
-/// each reads the original neighbour).
-fn or_pairs(v: &mut [u8], stride: usize, keep: impl Fn(usize) -> bool) {
-    for idx in 0..v.len().saturating_sub(stride) {
-        if keep(idx) {
-            v[idx] |= v[idx + stride];
+/// Block `b` of `v` (blocks of `len`) OR-ed with block `b + 1`, for `b < n`; block `n` and
+/// beyond cleared.
+fn or_next(v: &mut [u8], len: usize, n: usize) {
+    for b in 0..n {
+        let (head, tail) = v.split_at_mut((b + 1) * len);
+        for (x, y) in head[b * len..].iter_mut().zip(&tail[..len]) {
+            *x |= *y;
         }
     }
+    v[n * len..].fill(0);
 }
 
-/// One axis of a radius-1 dilation: `out[idx] = src[idx − s] | src[idx] | src[idx + s]`
-/// over the cells `0..n` of the axis whose coordinate is `coord(idx)` (neighbours outside
-/// `0..n` are absent), for the indices of the grid proper (`< grid`; the tail is left alone).
-fn dilate(src: &[u8], out: &mut [u8], s: usize, coord: impl Fn(usize) -> usize, n: usize, grid: usize) {
-    for (idx, o) in out.iter_mut().enumerate().take(grid) {
-        let c = coord(idx);
-        let mut v = src[idx];
-        if c < n {
-            if c > 0 {
-                v |= src[idx - s];
-            }
-            if c + 1 < n {
-                v |= src[idx + s];
+/// One axis of a radius-1 dilation over blocks of `len` (rows or slices): block `b < n` of
+/// `out` is block `b` of `src` OR-ed with its neighbours `b ± 1` that are `< n`; blocks from `n`
+/// on are copied.
+fn dilate_blocks(src: &[u8], out: &mut [u8], len: usize, n: usize) {
+    out.copy_from_slice(src);
+    for b in 0..n {
+        let o = &mut out[b * len..(b + 1) * len];
+        if b > 0 {
+            for (x, y) in o.iter_mut().zip(&src[(b - 1) * len..b * len]) {
+                *x |= *y;
             }
         }
-        *o = v;
+        if b + 1 < n {
+            for (x, y) in o.iter_mut().zip(&src[(b + 1) * len..(b + 2) * len]) {
+                *x |= *y;
+            }
+        }
     }
 }
 
@@ -303,10 +423,10 @@ struct Grid<'a> {
     nx: usize,
     /// Slice stride.
     nxy: usize,
-    /// The buffer is a prepared one (padded rows and tail).
+    /// The layout is a prepared square one (`nxy = nx²`, a power of two, with a padded tail).
     padded: bool,
-    /// Skip distances, for sparse prepared volumes.
-    skip: Option<&'a [u8]>,
+    /// Skipping data, for sparse prepared volumes.
+    skip: Option<&'a Skip>,
 }
 
 /// One object of a DRR: a volume in its own frame `S` (the CT for anatomy, the device model
@@ -365,8 +485,8 @@ impl<'a> DrrObject<'a> {
                 data: &volume.data,
                 nx: volume.nx,
                 nxy: volume.nxy,
-                padded: true,
-                skip: volume.skip.as_deref(),
+                padded: volume.square,
+                skip: volume.skip.as_ref(),
             },
             dims: volume.dims,
             spacing: volume.spacing,
@@ -424,7 +544,7 @@ pub fn render_batch(requests: &[DrrRequest<'_>], settings: &DrrSettings) -> Vec<
 
     // Per request: per object set-up (index-space transform and the covered pixel rectangle).
     let setups: Vec<Vec<Object<'_>>> = requests
-        .iter()
+        .par_iter()
         .map(|r| r.objects.iter().map(|o| Object::new(o, r.geometry)).collect())
         .collect();
     let mut images: Vec<Image> = requests
@@ -466,6 +586,17 @@ struct Object<'a> {
     v1: usize,
     /// The pose was not finite: the DRR is NaN.
     poisoned: bool,
+    /// For a sparse grid, per row of the rectangle the pixel spans that can see a live brick.
+    spans: Option<RowSpans>,
+    /// `(u0, u1)`.
+    whole: (usize, usize),
+}
+
+/// Per pixel row `v0 + r`, the spans `spans[starts[r]..starts[r + 1]]` (inclusive columns).
+struct RowSpans {
+    v0: usize,
+    starts: Vec<usize>,
+    spans: Vec<(usize, usize)>,
 }
 
 impl<'a> Object<'a> {
@@ -485,6 +616,10 @@ impl<'a> Object<'a> {
         } else if !empty {
             rect = pixel_rect(volume, g);
         }
+        let spans = match volume.grid.skip {
+            Some(skip) if !poisoned && rect.0 <= rect.1 => row_spans(volume, &skip.bricks, g, rect),
+            _ => None,
+        };
         Self {
             grid: volume.grid,
             dims,
@@ -495,6 +630,16 @@ impl<'a> Object<'a> {
             v0: rect.2,
             v1: rect.3,
             poisoned,
+            spans,
+            whole: (rect.0, rect.1),
+        }
+    }
+
+    /// The pixel spans of row `v` to trace (inclusive columns), for a row it covers.
+    fn spans(&self, v: usize) -> &[(usize, usize)] {
+        match &self.spans {
+            Some(s) => &s.spans[s.starts[v - s.v0]..s.starts[v - s.v0 + 1]],
+            None => core::slice::from_ref(&self.whole),
         }
     }
 
@@ -539,6 +684,98 @@ fn pixel_rect(volume: &DrrObject<'_>, g: &CarmGeometry) -> (usize, usize, usize,
     (u0 as usize, u1 as usize, v0 as usize, v1 as usize)
 }
 
+/// Per row of `rect`, the pixel spans whose rays can meet a live brick of `volume`: the
+/// union of the bounding boxes of the live bricks' projected corners, each widened by one
+/// pixel (as [`pixel_rect`]). `None` (trace the whole rectangle) when some brick corner is not
+/// in front of the source.
+fn row_spans(
+    volume: &DrrObject<'_>,
+    bricks: &Bricks,
+    g: &CarmGeometry,
+    rect: (usize, usize, usize, usize),
+) -> Option<RowSpans> {
+    let (u0, u1, v0, v1) = rect;
+    let (w, h) = (u1 - u0 + 1, v1 - v0 + 1);
+    let cells: [usize; 3] = core::array::from_fn(|a| volume.dims[a] - 1);
+    let nl: [usize; 3] = core::array::from_fn(|a| bricks.n[a] + 1);
+    // The projected brick lattice (corner `(i, j, k)` at cell `min(i · size, cells)`).
+    let mut lattice = Vec::with_capacity(nl[0] * nl[1] * nl[2]);
+    for k in 0..nl[2] {
+        for j in 0..nl[1] {
+            for i in 0..nl[0] {
+                let c = [i, j, k];
+                let mm: [f64; 3] =
+                    core::array::from_fn(|a| (c[a] * bricks.size[a]).min(cells[a]) as f64 * volume.spacing[a]);
+                let p = volume
+                    .carm_from_voxel
+                    .transform_point(&foramen_geometry::Point::<Voxel>::new(mm[0], mm[1], mm[2]));
+                let [u, v] = g.project(&p)?;
+                if !(u.is_finite() && v.is_finite()) {
+                    return None;
+                }
+                lattice.push([u, v]);
+            }
+        }
+    }
+    // Coverage counts per row as differences along the row.
+    let mut diff = vec![0i32; (w + 1) * h];
+    let [nx, ny, nz] = bricks.n;
+    for bk in 0..nz {
+        for bj in 0..ny {
+            for bi in 0..nx {
+                if !bricks.live[(bk * ny + bj) * nx + bi] {
+                    continue;
+                }
+                let (mut umin, mut umax, mut vmin, mut vmax) =
+                    (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+                for c in 0..8 {
+                    let (i, j, k) = (bi + (c & 1), bj + ((c >> 1) & 1), bk + (c >> 2));
+                    let [u, v] = lattice[(k * nl[1] + j) * nl[0] + i];
+                    umin = umin.min(u);
+                    umax = umax.max(u);
+                    vmin = vmin.min(v);
+                    vmax = vmax.max(v);
+                }
+                // Widened by a pixel and clipped to the rectangle (in its own coordinates).
+                let lo = |x: f64, o: usize| (x.floor() - 1.0 - o as f64).max(0.0);
+                let hi = |x: f64, o: usize, n: usize| (x.ceil() + 1.0 - o as f64).min(n as f64 - 1.0);
+                let (a0, a1) = (lo(umin, u0), hi(umax, u0, w));
+                let (b0, b1) = (lo(vmin, v0), hi(vmax, v0, h));
+                if a0 > a1 || b0 > b1 {
+                    continue;
+                }
+                let (a0, a1) = (a0 as usize, a1 as usize);
+                for r in b0 as usize..=b1 as usize {
+                    diff[r * (w + 1) + a0] += 1;
+                    diff[r * (w + 1) + a1 + 1] -= 1;
+                }
+            }
+        }
+    }
+    let mut starts = Vec::with_capacity(h + 1);
+    let mut spans = Vec::new();
+    for r in 0..h {
+        starts.push(spans.len());
+        let mut count = 0;
+        let mut open = None;
+        for (c, d) in diff[r * (w + 1)..(r + 1) * (w + 1)].iter().enumerate() {
+            let was = count > 0;
+            count += d;
+            match (was, count > 0) {
+                (false, true) => open = Some(c),
+                (true, false) => {
+                    if let Some(o) = open.take() {
+                        spans.push((u0 + o, u0 + c - 1));
+                    }
+                }
+                _ => {}
+            }
+        }
+    }
+    starts.push(spans.len());
+    Some(RowSpans { v0, starts, spans })
+}
+
 /// A pixel's ray: unit direction in `Carm` and the distance to the detector (mm).
 #[derive(Copy, Clone)]
 struct PixelRay {
@@ -553,45 +790,36 @@ fn render_row(g: &CarmGeometry, objects: &[Object<'_>], v: usize, row: &mut [f32
         row.fill(f32::NAN);
         return;
     }
-    let mut umin = usize::MAX;
-    let mut umax = 0;
     for o in objects.iter().filter(|o| o.covers_row(v)) {
-        umin = umin.min(o.u0);
-        umax = umax.max(o.u1);
-    }
-    if umin > umax {
-        return;
-    }
-    // The rays of the pixels `umin..=umax`, shared by the objects (`None`: no ray).
-    let rays: Vec<Option<PixelRay>> = (umin..=umax)
-        .map(|u| {
-            let p = g.detector_point(u as f64, v as f64).coords.coords;
-            let t_det = p.norm();
-            (t_det > 0.0 && t_det.is_finite()).then(|| PixelRay { d: p / t_det, t_det })
-        })
-        .collect();
-    for o in objects.iter().filter(|o| o.covers_row(v)) {
-        let us = o.u0..=o.u1.min(row.len() - 1);
-        let rays = &rays[o.u0 - umin..=o.u1 - umin];
-        let out = &mut row[us];
-        march_object_row(o, rays, out, step);
+        for &(u0, u1) in o.spans(v) {
+            march_object_row(g, o, v, u0, &mut row[u0..=u1], step);
+        }
     }
 }
 
-/// [`march_row`] with the row layout of the object's grid: fixed-size windows for a prepared
-/// grid (its row stride, a power of two up to 4096, as a constant), else the plain layout.
-fn march_object_row(o: &Object<'_>, rays: &[Option<PixelRay>], out: &mut [f32], step: f64) {
+/// The ray of pixel `(u, v)`; `None` when it has none.
+#[inline(always)]
+fn pixel_ray(g: &CarmGeometry, u: usize, v: usize) -> Option<PixelRay> {
+    let p = g.detector_point(u as f64, v as f64).coords.coords;
+    let t_det = p.norm();
+    (t_det > 0.0 && t_det.is_finite()).then(|| PixelRay { d: p / t_det, t_det })
+}
+
+/// [`march_row`] with the row layout of the object's grid: one fixed-size window for a
+/// prepared square grid (its side, a power of two up to [`MAX_SIDE`], as a constant), else the
+/// plain layout.
+fn march_object_row(geometry: &CarmGeometry, o: &Object<'_>, v: usize, u0: usize, out: &mut [f32], step: f64) {
     let g = &o.grid;
-    macro_rules! pow2 {
-        ($($nx:literal => $w:literal),*) => {
+    let rays = |u: usize| pixel_ray(geometry, u0 + u, v);
+    macro_rules! square {
+        ($($s:literal),*) => {
             match (g.padded, g.nx) {
-                $( (true, $nx) => march_row(Pow2::<$nx, $w> { nxy: g.nxy }, o, rays, out, step), )*
+                $( (true, $s) => march_row(Square::<$s, { $s * $s + $s + 2 }>, o, rays, out, step), )*
                 _ => march_row(Plain { nx: g.nx, nxy: g.nxy }, o, rays, out, step),
             }
         };
     }
-    pow2!(1 => 3, 2 => 4, 4 => 6, 8 => 10, 16 => 18, 32 => 34, 64 => 66, 128 => 130, 256 => 258,
-          512 => 514, 1024 => 1026, 2048 => 2050, 4096 => 4098)
+    square!(1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024, 2048, 4096)
 }
 
 /// How the eight voxels of a cell are read.
@@ -632,32 +860,32 @@ impl Rows for Plain {
     }
 }
 
-/// A prepared layout with row stride `NX` (a constant): two windows of `W = NX + 2` values
-/// (slices `k` and `k + 1`), read at constant offsets.
+/// A prepared square layout of side `S` (row stride `S`, slice stride `S²`, constants): one
+/// window of `W = S² + S + 2` values, read at constant offsets.
 #[derive(Copy, Clone)]
-struct Pow2<const NX: usize, const W: usize> {
-    nxy: usize,
-}
+struct Square<const S: usize, const W: usize>;
 
-impl<const NX: usize, const W: usize> Rows for Pow2<NX, W> {
+impl<const S: usize, const W: usize> Rows for Square<S, W> {
     #[inline(always)]
     fn nx(self) -> usize {
-        NX
+        S
     }
     #[inline(always)]
     fn nxy(self) -> usize {
-        self.nxy
+        S * S
     }
     #[inline(always)]
     fn pairs(self, data: &[f32], base: usize) -> [[f32; 2]; 4] {
-        let window = |at: usize| -> &[f32; W] {
-            data[at..at + W]
-                .try_into()
-                .unwrap_or_else(|_| unreachable!("a window has W values"))
-        };
-        let a = window(base);
-        let b = window(base + self.nxy);
-        [[a[0], a[1]], [a[NX], a[NX + 1]], [b[0], b[1]], [b[NX], b[NX + 1]]]
+        let w: &[f32; W] = data[base..base + W]
+            .try_into()
+            .unwrap_or_else(|_| unreachable!("a window has W values"));
+        let (r, s) = (S, S * S);
+        [
+            [w[0], w[1]],
+            [w[r], w[r + 1]],
+            [w[s], w[s + 1]],
+            [w[s + r], w[s + r + 1]],
+        ]
     }
 }
 
@@ -670,34 +898,45 @@ struct Ray {
     n: usize,
 }
 
-/// Adds the object's line integrals (`step ·` the march) to `out` (the pixels `u0..=u1`, with
-/// their rays): in pairs of rays for dense grids, one ray at a time with empty-space skipping
-/// for sparse ones.
+/// Adds the object's line integrals (`step ·` the march) to `out` (pixels whose rays are
+/// `rays(0..out.len())`): in pairs of rays for dense grids, one ray at a time with empty-space
+/// skipping for sparse ones.
 #[inline(always)]
-fn march_row<R: Rows>(rows: R, o: &Object<'_>, rays: &[Option<PixelRay>], out: &mut [f32], step: f64) {
+fn march_row<R: Rows>(rows: R, o: &Object<'_>, rays: impl Fn(usize) -> Option<PixelRay>, out: &mut [f32], step: f64) {
+    /// Pixels set up together: their set-ups are independent dependency chains (square
+    /// root, divisions), which the processor overlaps when they are not interleaved with
+    /// marches.
+    const CHUNK: usize = 16;
     let data = o.grid.data;
     let add = |px: &mut f32, sum: f64| *px += (step * sum) as f32;
-    if let Some(skip) = o.grid.skip {
-        for (px, r) in out.iter_mut().zip(rays) {
-            if let Some(ray) = r.and_then(|r| clip(o, &r, step)) {
-                add(px, march_sparse(rows, data, skip, &ray));
-            }
-        }
-        return;
-    }
+    let mut setups = [None; CHUNK];
     let mut pending: Option<(usize, Ray)> = None;
-    for (u, r) in rays.iter().enumerate() {
-        let Some(ray) = r.and_then(|r| clip(o, &r, step)) else {
-            continue;
-        };
-        match pending.take() {
-            None => pending = Some((u, ray)),
-            Some((u_first, first)) => {
-                let (s0, s1) = march_pair(rows, data, &first, &ray);
-                add(&mut out[u_first], s0);
-                add(&mut out[u], s1);
+    let mut c0 = 0;
+    while c0 < out.len() {
+        let len = CHUNK.min(out.len() - c0);
+        for (k, s) in setups.iter_mut().enumerate().take(len) {
+            *s = rays(c0 + k).and_then(|r| clip(o, &r, step));
+        }
+        for (k, setup) in setups.iter().enumerate().take(len) {
+            let (u, Some(ray)) = (c0 + k, *setup) else {
+                continue;
+            };
+            if let Some(skip) = o.grid.skip {
+                if let Some(span) = live_span(&skip.columns, &ray) {
+                    add(&mut out[u], march_sparse(rows, data, &skip.dist, &ray, span));
+                }
+                continue;
+            }
+            match pending.take() {
+                None => pending = Some((u, ray)),
+                Some((u_first, first)) => {
+                    let (s0, s1) = march_pair(rows, data, &first, &ray);
+                    add(&mut out[u_first], s0);
+                    add(&mut out[u], s1);
+                }
             }
         }
+        c0 += len;
     }
     if let Some((u, ray)) = pending {
         add(&mut out[u], march_one(rows, data, ray.pos, ray.delta, ray.n, 0.0));
@@ -827,38 +1066,78 @@ fn march_pair<R: Rows>(rows: R, data: &[f32], a: &Ray, b: &Ray) -> (f64, f64) {
     )
 }
 
-/// [`march_one`] from zero, leaving out the samples whose cells are provably dead (each of
-/// them would add exactly `+0.0`; see the module documentation).
+/// The samples `s0..=s1` of `ray` outside which no sample is in a live cell (`None`: no
+/// sample is): along the axis the ray moves fastest on, the extent of the live cells in the
+/// columns that the ray crosses, turned into sample indices (widened by one sample for the
+/// rounding of that conversion).
+fn live_span(columns: &[Columns; 3], ray: &Ray) -> Option<(usize, usize)> {
+    let last = ray.n - 1;
+    let (p0, d) = (ray.pos, ray.delta);
+    let a = (0..3).max_by_key(|&ax| d[ax].unsigned_abs()).unwrap_or(0);
+    if d[a] == 0 {
+        // The ray does not move: one cell.
+        return Some((0, last));
+    }
+    let p1: [i64; 3] = core::array::from_fn(|ax| p0[ax] + last as i64 * d[ax]);
+    let cells = |ax: usize| {
+        let (x, y) = ((p0[ax] >> 32) as usize, (p1[ax] >> 32) as usize);
+        (x.min(y), x.max(y))
+    };
+    let (b, c) = match a {
+        0 => (1, 2),
+        1 => (0, 2),
+        _ => (0, 1),
+    };
+    let (lo, hi) = columns[a].extent(cells(b), cells(c))?;
+    // Samples with cell `a` in `lo..=hi`: positions in `[lo · 2³², (hi + 1) · 2³²)`.
+    // Exact integers in f64 (cells < 2²⁰, see `skip_data`); the quotients are within a hair
+    // of the exact ones, and the conversions below truncate after widening by one sample.
+    let (from, to) = ((i64::from(lo) << 32) as f64, (i64::from(hi + 1) << 32) as f64);
+    let (start, inv) = (p0[a] as f64, 1.0 / d[a] as f64);
+    let (s_from, s_to) = ((from - start) * inv, (to - start) * inv);
+    let (s_min, s_max) = (s_from.min(s_to), s_from.max(s_to));
+    if s_max < -1.0 || s_min > last as f64 + 1.0 {
+        return None;
+    }
+    let first = (s_min - 1.0) as usize;
+    let end = ((s_max + 1.0) as usize).min(last);
+    (first <= end).then_some((first, end))
+}
+
+/// The samples `span` of [`march_one`] from zero, leaving out those whose cells are provably
+/// dead (each of them would add exactly `+0.0`; see the module documentation).
 #[inline(always)]
-fn march_sparse<R: Rows>(rows: R, data: &[f32], skip: &[u8], ray: &Ray) -> f64 {
+fn march_sparse<R: Rows>(rows: R, data: &[f32], skip: &[u8], ray: &Ray, span: (usize, usize)) -> f64 {
     let delta = ray.delta;
     let dmax = delta.iter().map(|d| d.unsigned_abs()).max().unwrap_or(0);
-    // Samples per cell of motion, rounded down (a hair below the exact 2³² / max|Δ|, so that
-    // `(D − 1) · per` never exceeds the exact bound); infinite for a ray that does not move.
-    let per = if dmax == 0 {
-        f64::INFINITY
-    } else {
-        4_294_967_296.0 / dmax as f64 * (1.0 - 1e-12)
-    };
-    let n = ray.n;
-    let mut p = ray.pos;
-    let mut i = 0usize;
+    // ⌊2⁶⁴ / max|Δ|⌋ (at most the exact value): `(D − 1) · per >> 32` is then at most
+    // ⌊(D − 1) · 2³² / max|Δ|⌋, the number of further samples that stay within D − 1 cells.
+    let per = u64::MAX.checked_div(dmax).unwrap_or(u64::MAX);
+    let n = span.1 + 1;
+    let mut i = span.0;
+    let s = i as i64;
+    let mut p = [
+        ray.pos[0] + s * delta[0],
+        ray.pos[1] + s * delta[1],
+        ray.pos[2] + s * delta[2],
+    ];
     let mut sum = 0.0f64;
     while i < n {
         let dist = skip[cell(rows, p)];
         if dist == 0 {
             sum += f64::from(sample(rows, data, p));
-            p = [p[0] + delta[0], p[1] + delta[1], p[2] + delta[2]];
-            i += 1;
-        } else {
-            // This sample and the next ⌊(D − 1) · 2³² / max|Δ|⌋ are in dead cells (a NaN
-            // product, 0 · ∞, converts to 0).
-            let more = (f64::from(dist - 1) * per) as usize;
-            let jump = more.saturating_add(1).min(n - i);
+        } else if dist > 2 {
+            // This sample and the next ⌊(D − 1) · 2³² / max|Δ|⌋ are in dead cells.
+            let more = ((u128::from(dist - 1) * u128::from(per)) >> 32) as u64;
+            let jump = usize::try_from(more).unwrap_or(usize::MAX).min(n - i - 1);
             let j = jump as i64;
             p = [p[0] + j * delta[0], p[1] + j * delta[1], p[2] + j * delta[2]];
             i += jump;
         }
+        // A dead sample close to live cells: the next one (no multiplication on the
+        // dependency chain).
+        p = [p[0] + delta[0], p[1] + delta[1], p[2] + delta[2]];
+        i += 1;
     }
     sum
 }
