@@ -383,13 +383,14 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
         }
         let verts = anatomy.objects();
         let t = Instant::now();
-        let rigid = workflows::rigid_spine(&by_view[..1], &verts, init, &schedule, seed.wrapping_add(1))
+        let context = &anatomy.prepared_background;
+        let rigid = workflows::rigid_spine(&by_view[..1], &verts, Some(context), init, &schedule, seed.wrapping_add(1))
             .map_err(|e| format!("rigid spine registration: {e}"))?;
         result.runs.push(metrics("rigid_spine", &rigid.run, t.elapsed().as_secs_f64()));
         result.rigid_spine = Some(raw(&rigid.pose));
         let t = Instant::now();
         let est = vec![rigid.pose; verts.len()];
-        let vbv = workflows::vertebra_by_vertebra(&by_view, &verts, &est, &vertebra, seed.wrapping_add(2))
+        let vbv = workflows::vertebra_by_vertebra(&by_view, &verts, Some((context, rigid.pose)), &est, &vertebra, seed.wrapping_add(2))
             .map_err(|e| format!("vertebra-by-vertebra registration: {e}"))?;
         result.runs.push(metrics("vertebra_by_vertebra", &vbv.run, t.elapsed().as_secs_f64()));
         result.vertebrae = anatomy.vertebrae.iter().zip(&vbv.pose).map(|(v, p)| (v.name.clone(), raw(p))).collect();

@@ -49,6 +49,14 @@ pub struct StudyArgs {
     /// problem (`problem.json`) and its ground truth (`truth.json`) into this folder.
     #[arg(long)]
     export: Option<PathBuf>,
+    /// Settings preset: `full` (the study as documented) or `ci` (the reduced configuration CI
+    /// runs: 384² images, two device configurations, smaller searches).
+    #[arg(long, default_value = "full")]
+    preset: String,
+    /// Which workflows: `all`, `device`, or `spine` (then the multi-view spine workflows use the
+    /// true C-arm views instead of those the device registration recovers).
+    #[arg(long, default_value = "all")]
+    workflows: String,
     /// The trial `--export` writes.
     #[arg(long, default_value_t = 0)]
     export_trial: usize,
@@ -207,12 +215,23 @@ fn run(args: &StudyArgs) -> Result<ExitCode, StudyError> {
         return Ok(finish(&s, args));
     }
     let (shard, shards) = parse_shard(&args.shard).map_err(StudyError::Settings)?;
-    let mut config = StudyConfig::default();
+    let mut config = match args.preset.as_str() {
+        "full" => StudyConfig::default(),
+        "ci" => StudyConfig::ci(),
+        p => return Err(StudyError::Settings(format!("--preset {p:?}: expected full or ci"))),
+    };
     if let Some(s) = args.detector_scale {
         if !(s.is_finite() && (0.25..=1.0).contains(&s)) {
             return Err(StudyError::Settings(format!("--detector-scale {s}: must be in [0.25, 1]")));
         }
         config.detector_scale = s;
+    }
+    config.validate()?;
+    match args.workflows.as_str() {
+        "all" => {}
+        "device" => config.run_spine = false,
+        "spine" => config.run_device = false,
+        w => return Err(StudyError::Settings(format!("--workflows {w:?}: expected all, device or spine"))),
     }
     let dir = args.ct.clone().unwrap_or_else(default_ct_dir);
     let t0 = Instant::now();

@@ -134,6 +134,13 @@ pub struct Level {
     pub tol_x: f64,
     /// How far objects may move in this level (mm): it sizes the similarity's crop.
     pub margin_mm: f64,
+    /// This level's DRR step (mm) as a multiple of the schedule's (`1` = the schedule's).
+    #[serde(default = "one")]
+    pub step_factor: f64,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 /// A coarse-to-fine schedule.
@@ -148,8 +155,8 @@ pub struct Schedule {
 }
 
 impl Schedule {
-    /// The default two-level schedule: a coarse search at ds 0.125 covering the study's
-    /// initial errors (10 mm, 10°) and a fine search at ds 0.25 (the paper's level, Gao's
+    /// The default two-level schedule: a coarse search at ds 0.125 (DRR step twice the
+    /// schedule's) covering the study's initial errors (10 mm, 10°) and a fine search at ds 0.25 (the paper's level, Gao's
     /// device σ of 2.5°/2.5 mm narrowed to 1.5°/1.5 mm with λ = 12, TolFun 1e-4).
     #[must_use]
     pub fn standard() -> Self {
@@ -164,6 +171,7 @@ impl Schedule {
                     tol_fun: 1e-3,
                     tol_x: 1e-2,
                     margin_mm: 20.0,
+                    step_factor: 2.0,
                 },
                 Level {
                     ds: 0.25,
@@ -173,6 +181,7 @@ impl Schedule {
                     tol_fun: 1e-4,
                     tol_x: 1e-2,
                     margin_mm: 6.0,
+                    step_factor: 1.0,
                 },
             ],
             prior: None,
@@ -228,15 +237,14 @@ pub fn run(
 ) -> Result<RunResult, RegistrationError> {
     let mut deltas = vec![Pose::<Carm, Carm>::identity(); moving.len()];
     let mut outcomes = Vec::with_capacity(schedule.levels.len());
-    let drr = DrrSettings {
-        step_mm: schedule.step_mm,
-    };
-    if !(schedule.step_mm.is_finite() && schedule.step_mm > 0.0) {
-        return Err(RegistrationError::NonFinite {
-            what: format!("DRR step {}", schedule.step_mm),
-        });
-    }
     for (li, level) in schedule.levels.iter().enumerate() {
+        let step = schedule.step_mm * level.step_factor;
+        if !(step.is_finite() && step > 0.0) {
+            return Err(RegistrationError::NonFinite {
+                what: format!("DRR step {step} of level {li}"),
+            });
+        }
+        let drr = DrrSettings { step_mm: step };
         let config = PatchGradNccConfig::for_ds(level.ds);
         let mut shots = Vec::new();
         for (i, img) in images.iter().enumerate() {

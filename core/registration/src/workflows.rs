@@ -154,13 +154,18 @@ fn centroid_in_camera(vertebrae: &[VertebraObject<'_>], poses: &[Pose<Carm, Ct>]
     Point::from(nalgebra::Point3::from(s / vertebrae.len().max(1) as f64))
 }
 
-/// Rigid spine registration (eq. 3): every vertebra moves with one pose `T_{Carm←CT}`.
+/// Rigid spine registration (eq. 3): every vertebra moves with one pose `T_{Carm←CT}`. With
+/// `context` (the rest of the CT: soft tissue and ribs, the vertebrae removed) it moves with
+/// them: in a chest or abdomen CT the ribs and organ outlines carry most of the image's
+/// gradients, and registering the patient as one rigid body first is far more robust than the
+/// vertebrae alone (which the vertebra-by-vertebra step then refines).
 ///
 /// # Errors
 /// [`RegistrationError`] for inconsistent inputs or a failed level.
 pub fn rigid_spine(
     images: &[PreparedImage],
     vertebrae: &[VertebraObject<'_>],
+    context: Option<&PreparedVolume<Ct>>,
     initial: Pose<Carm, Ct>,
     schedule: &Schedule,
     seed: u64,
@@ -171,7 +176,12 @@ pub fn rigid_spine(
     let poses = vec![initial; vertebrae.len()];
     let moving = Moving {
         appearances: (0..images.len())
-            .flat_map(|i| vertebrae.iter().map(move |v| (i, DrrObject::prepared(v.volume, initial))))
+            .flat_map(|i| {
+                vertebrae
+                    .iter()
+                    .map(move |v| (i, DrrObject::prepared(v.volume, initial)))
+                    .chain(context.map(|c| (i, DrrObject::prepared(c, initial))))
+            })
             .collect(),
         pivot: centroid_in_camera(vertebrae, &poses),
     };
@@ -193,14 +203,15 @@ pub struct VertebraSettings {
 
 /// Vertebra-by-vertebra registration (eq. 4): each vertebra `m` in turn is registered with its
 /// own pose `T_{Carm←CT, m}` in every image while the others are rendered at their current
-/// estimates as background; `sweeps` passes. `initial` is one pose per vertebra (e.g. the rigid
-/// spine result for all).
+/// estimates as background, with `context` (the rest of the CT at the rigid estimate) if given;
+/// `sweeps` passes. `initial` is one pose per vertebra (e.g. the rigid spine result for all).
 ///
 /// # Errors
 /// [`RegistrationError`] for inconsistent inputs or a failed level.
 pub fn vertebra_by_vertebra(
     images: &[PreparedImage],
     vertebrae: &[VertebraObject<'_>],
+    context: Option<(&PreparedVolume<Ct>, Pose<Carm, Ct>)>,
     initial: &[Pose<Carm, Ct>],
     settings: &VertebraSettings,
     seed: u64,
@@ -224,6 +235,7 @@ pub fn vertebra_by_vertebra(
                 .enumerate()
                 .filter(|(i, _)| *i != m)
                 .map(|(_, (v, p))| DrrObject::prepared(v.volume, *p))
+                .chain(context.map(|(c, p)| DrrObject::prepared(c, p)))
                 .collect();
             let statics = vec![others; images.len()];
             let s = seed.wrapping_add((sweep * vertebrae.len() + m) as u64 * 10);

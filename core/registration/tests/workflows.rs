@@ -95,7 +95,7 @@ fn a_single_object_is_recovered_from_one_view() {
         volume: &prepared,
         centroid: Point::origin(),
     };
-    let r = workflows::rigid_spine(&[img], &[obj], init, &s, 7).unwrap();
+    let r = workflows::rigid_spine(&[img], &[obj], None, init, &s, 7).unwrap();
     let (t0, r0) = error(&truth, &init);
     let (t, a) = error(&truth, &r.pose);
     println!("single view: {t0:.2} mm {r0:.2}° → {t:.3} mm {a:.3}°");
@@ -103,7 +103,7 @@ fn a_single_object_is_recovered_from_one_view() {
     assert!(t < 2.0 && a < 1.0, "{t} mm {a}°");
     // Deterministic: the same seed gives the same bits.
     let img2 = PreparedImage::new(&fixed, &g, 30, &s.factors(), 512.0 / 1536.0, Pose::identity_between()).unwrap();
-    let r2 = workflows::rigid_spine(&[img2], &[obj], init, &s, 7).unwrap();
+    let r2 = workflows::rigid_spine(&[img2], &[obj], None, init, &s, 7).unwrap();
     assert_eq!(r.pose.to_raw(), r2.pose.to_raw());
 }
 

@@ -59,6 +59,10 @@ pub struct StudyConfig {
     pub device_height_mm: f64,
     /// Registration schedule of the multi-view device refinement (eq. 2).
     pub device_refine: Schedule,
+    /// Run the device workflows (otherwise the multi-view spine workflows use the true views).
+    pub run_device: bool,
+    /// Run the spine workflows.
+    pub run_spine: bool,
 }
 
 impl Default for StudyConfig {
@@ -69,7 +73,8 @@ impl Default for StudyConfig {
         local.levels[0].sigma = [3.0 * DEG, 3.0 * DEG, 3.0 * DEG, 3.0, 3.0, 6.0];
         local.levels[0].margin_mm = 10.0;
         local.levels[0].population = 12;
-        local.levels[0].max_iterations = 40;
+        local.levels[0].max_iterations = 60;
+        local.levels[1].max_iterations = 80;
         Self {
             detector_scale: 0.5,
             source_to_iso_mm: 700.0,
@@ -86,6 +91,10 @@ impl Default for StudyConfig {
                 // An initialisation for vertebra-by-vertebra: the coarse level suffices.
                 let mut s = std.clone();
                 s.levels.truncate(1);
+                // The whole CT moves: coarse samples through the soft tissue suffice here.
+                s.levels[0].step_factor = 4.0;
+                s.levels[0].population = 16;
+                s.levels[0].max_iterations = 40;
                 s
             },
             crop_px: 50,
@@ -99,7 +108,60 @@ impl Default for StudyConfig {
                 s.levels.remove(0);
                 s
             },
+            run_device: true,
+            run_spine: true,
         }
+    }
+}
+
+impl StudyConfig {
+    /// The reduced configuration CI runs (`foramen study --preset ci`): 384² images, two device
+    /// configurations, smaller populations and generation limits, no separate multi-view
+    /// device refinement level beyond one. The same trials and perturbations as the full study;
+    /// its accuracy is somewhat worse, and CI's thresholds say so (README).
+    #[must_use]
+    pub fn ci() -> Self {
+        let mut c = Self::default();
+        c.detector_scale = 0.25;
+        c.device_configs = 2;
+        for s in [&mut c.schedule, &mut c.rigid_spine, &mut c.vertebra.schedule, &mut c.device_refine] {
+            for l in &mut s.levels {
+                l.population = l.population.min(12);
+                l.max_iterations = l.max_iterations.min(35);
+            }
+        }
+        c
+    }
+
+    /// Checks the settings a trial relies on.
+    ///
+    /// # Errors
+    /// [`StudyError::Settings`] naming the setting.
+    pub fn validate(&self) -> Result<(), StudyError> {
+        let bad = |what: &str, v: f64| Err(StudyError::Settings(format!("{what} = {v} is out of range")));
+        if !(self.detector_scale.is_finite() && (0.25..=1.0).contains(&self.detector_scale)) {
+            return bad("detector_scale", self.detector_scale);
+        }
+        for (what, v) in [
+            ("deform_deg", self.deform_deg),
+            ("init_rot_deg", self.init_rot_deg),
+            ("init_trans_mm", self.init_trans_mm),
+            ("config_rot_deg", self.config_rot_deg),
+            ("config_trans_mm", self.config_trans_mm),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(what, v);
+            }
+        }
+        if let Some(n0) = self.photons_per_pixel
+            && !(n0.is_finite() && n0 > 0.0)
+        {
+            return bad("photons_per_pixel", n0);
+        }
+        if self.device_configs == 0 {
+            return bad("device_configs", 0.0);
+        }
+        Ok(())
     }
 }
 
@@ -576,7 +638,8 @@ pub fn spine_workflows(
         ("multi_view_rigid_spine", "multi_view_vertebra", &multi),
     ] {
         let t0 = Instant::now();
-        let rigid = workflows::rigid_spine(imgs, &verts, setup.spine_init, &config.rigid_spine, setup.seed)
+        let context = &anatomy.prepared_background;
+        let rigid = workflows::rigid_spine(imgs, &verts, Some(context), setup.spine_init, &config.rigid_spine, setup.seed)
             .map_err(err(name_rigid))?;
         let t_rigid = t0.elapsed().as_secs_f64();
         let est = vec![rigid.pose; verts.len()];
@@ -589,7 +652,14 @@ pub fn spine_workflows(
             last_similarity(&rigid.run),
         ));
         let t1 = Instant::now();
-        let vbv = workflows::vertebra_by_vertebra(imgs, &verts, &est, &config.vertebra, setup.seed.wrapping_add(7))
+        let vbv = workflows::vertebra_by_vertebra(
+            imgs,
+            &verts,
+            Some((context, rigid.pose)),
+            &est,
+            &config.vertebra,
+            setup.seed.wrapping_add(7),
+        )
             .map_err(err(name_vbv))?;
         let t_vbv = t_rigid + t1.elapsed().as_secs_f64();
         rows.push(summarise(
@@ -619,7 +689,13 @@ pub fn run_trial(
 ) -> Result<Vec<Row>, StudyError> {
     let setup = sample(anatomy, config, study_seed, index);
     let images = simulate(anatomy, prepared, &setup, config);
-    let (mut rows, views) = device_workflows(model, prepared, &setup, config, &images)?;
-    rows.extend(spine_workflows(anatomy, &setup, config, &images, &views)?);
+    let (mut rows, views) = if config.run_device {
+        device_workflows(model, prepared, &setup, config, &images)?
+    } else {
+        (Vec::new(), setup.views.clone())
+    };
+    if config.run_spine {
+        rows.extend(spine_workflows(anatomy, &setup, config, &images, &views)?);
+    }
     Ok(rows)
 }
