@@ -36,9 +36,10 @@ pub struct StudyArgs {
     /// Simulated image resolution relative to the 1536² detector (1 = full, 0.5 = 768²).
     #[arg(long)]
     detector_scale: Option<f64>,
-    /// Fail (exit 1) when a workflow misses the accuracy target, loosened by `--slack`.
+    /// Fail (exit 1) when a workflow misses its threshold: `targets` (the accuracy
+    /// targets, times `--slack`) or `ci` (the regression gate of the CI preset, README).
     #[arg(long)]
-    check: bool,
+    check: Option<String>,
     /// Factor on the error thresholds of `--check` (1 = the targets).
     #[arg(long, default_value_t = 1.0)]
     slack: f64,
@@ -53,8 +54,9 @@ pub struct StudyArgs {
     /// runs: 384² images, two device configurations, smaller searches).
     #[arg(long, default_value = "full")]
     preset: String,
-    /// Which workflows: `all`, `device`, or `spine` (then the multi-view spine workflows use the
-    /// true C-arm views instead of those the device registration recovers).
+    /// Which workflows: `all`, `device`, `spine` (then the multi-view spine workflows use the
+    /// true C-arm views instead of those the device registration recovers), or `single` (the
+    /// single-view device, rigid spine and vertebra-by-vertebra workflows only).
     #[arg(long, default_value = "all")]
     workflows: String,
     /// The trial `--export` writes.
@@ -183,15 +185,19 @@ fn write_outputs(rows: &[Row], out: &Path, csv_name: &str) -> Result<Vec<Summary
 fn finish(summaries: &[Summary], args: &StudyArgs) -> ExitCode {
     println!("{}", report::table(summaries));
     println!("written to {}", args.out.display());
-    if args.check {
-        let f = report::failures(summaries, args.slack);
+    if let Some(which) = &args.check {
+        let f = match which.as_str() {
+            "targets" => report::failures(summaries, args.slack),
+            "ci" => report::ci_failures(summaries),
+            w => vec![format!("--check {w:?}: expected targets or ci")],
+        };
         if !f.is_empty() {
             for x in &f {
                 eprintln!("study check FAILED: {x}");
             }
             return ExitCode::from(1);
         }
-        println!("study check: every workflow within its target (slack {})", args.slack);
+        println!("study check ({which}): every workflow within its threshold");
     }
     ExitCode::SUCCESS
 }
@@ -231,7 +237,8 @@ fn run(args: &StudyArgs) -> Result<ExitCode, StudyError> {
         "all" => {}
         "device" => config.run_spine = false,
         "spine" => config.run_device = false,
-        w => return Err(StudyError::Settings(format!("--workflows {w:?}: expected all, device or spine"))),
+        "single" => config.single_view_only = true,
+        w => return Err(StudyError::Settings(format!("--workflows {w:?}: expected all, device, spine or single"))),
     }
     let dir = args.ct.clone().unwrap_or_else(default_ct_dir);
     let t0 = Instant::now();

@@ -265,3 +265,37 @@ pub fn failures(summaries: &[Summary], slack: f64) -> Vec<String> {
     }
     out
 }
+
+/// CI's regression gate for the reduced study (`--preset ci --workflows single`): per workflow
+/// `(max mean mm, max mean deg)`. These are *not* the targets: they sit above what the
+/// CI preset measured (README) so that a regression fails CI while the full-size study is what
+/// is compared with the paper.
+#[must_use]
+pub fn ci_threshold(workflow: &str) -> Option<(f64, f64)> {
+    Some(match workflow {
+        "single_view_rigid_spine" => (1.5, 7.0),
+        "single_view_vertebra" => (3.0, 1.0),
+        "single_view_device" => (8.0, 1.5),
+        _ => return None,
+    })
+}
+
+/// The workflows whose summary misses [`ci_threshold`].
+#[must_use]
+pub fn ci_failures(summaries: &[Summary]) -> Vec<String> {
+    let mut out = Vec::new();
+    for m in summaries {
+        if let Some((mm, deg)) = ci_threshold(&m.workflow) {
+            if !(m.trans_mean <= mm) {
+                out.push(format!("{}: mean translation {:.3} mm > CI gate {mm}", m.workflow, m.trans_mean));
+            }
+            if !(m.rot_mean <= deg) {
+                out.push(format!("{}: mean rotation {:.3}° > CI gate {deg}", m.workflow, m.rot_mean));
+            }
+        }
+    }
+    if summaries.is_empty() {
+        out.push("no workflow ran".to_string());
+    }
+    out
+}

@@ -63,6 +63,8 @@ pub struct StudyConfig {
     pub run_device: bool,
     /// Run the spine workflows.
     pub run_spine: bool,
+    /// Only the single-view workflows (single device, rigid spine, vertebra-by-vertebra).
+    pub single_view_only: bool,
 }
 
 impl Default for StudyConfig {
@@ -110,6 +112,7 @@ impl Default for StudyConfig {
             },
             run_device: true,
             run_spine: true,
+            single_view_only: false,
         }
     }
 }
@@ -264,12 +267,14 @@ pub fn sample(anatomy: &Anatomy, config: &StudyConfig, study_seed: u64, index: u
     let a1 = (lo + rng.random::<f64>() * (hi - lo)) * DEG;
     let a2 = (lo + rng.random::<f64>() * (hi - lo)) * DEG;
     let views = vec![Pose::identity_between(), orbital_view(&iso, a1), orbital_view(&iso, -a2)];
-    // The device above the spine (towards the detector), its tube pointing down at the spine
-    // (device +z along camera −z), turned a little.
+    // The device above the spine (towards the detector), its tube aimed down at the spine at
+    // the oblique angle of a transforaminal approach (35° from the beam, turned a little), so
+    // the tube is seen along its length rather than end-on.
     let down = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(Matrix3::new(
         1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0,
     )));
-    let dev_r = random_rotation(&mut rng, 15.0 * DEG) * down;
+    let oblique = se3::axis_angle(&Vector3::y(), 35.0 * DEG);
+    let dev_r = random_rotation(&mut rng, 15.0 * DEG) * oblique * down;
     let dev_t = iso.coords.coords + Vector3::new(0.0, 0.0, -config.device_height_mm) + random_translation(&mut rng, 10.0);
     let device: Pose<Carm, Device> = Pose::from_parts(dev_t, dev_r);
     let mut configs = vec![Pose::identity()];
@@ -559,6 +564,9 @@ pub fn device_workflows(
         last_similarity(&single.run),
     ));
 
+    if config.single_view_only {
+        return Ok((rows, setup.views.clone()));
+    }
     let t = Instant::now();
     let joint = workflows::device(
         &per_view[0],
@@ -633,10 +641,12 @@ pub fn spine_workflows(
     let init = vec![setup.spine_init; verts.len()];
     let init_err = vertebra_errors(anatomy, &setup.vertebrae, &init);
     let mut rows = Vec::new();
-    for (name_rigid, name_vbv, imgs) in [
+    let cases = [
         ("single_view_rigid_spine", "single_view_vertebra", &single),
         ("multi_view_rigid_spine", "multi_view_vertebra", &multi),
-    ] {
+    ];
+    let n = if config.single_view_only { 1 } else { 2 };
+    for (name_rigid, name_vbv, imgs) in cases.into_iter().take(n) {
         let t0 = Instant::now();
         let context = &anatomy.prepared_background;
         let rigid = workflows::rigid_spine(imgs, &verts, Some(context), setup.spine_init, &config.rigid_spine, setup.seed)
