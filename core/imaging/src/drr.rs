@@ -52,39 +52,55 @@
 //! for any number of threads and equals rendering the requests one by one with [`render`].
 //!
 //! Every shortcut is exact: it gives the same bits as the plain march written in the
-//! specification (the tests compare the two on synthetic volumes and on the example CT).
+//! specification (`tests/drr_exact.rs` compares the two, pixel for pixel, on synthetic dense
+//! and sparse volumes, with signed zeros, negative values and NaN, and on the example CT and
+//! a label-masked vertebra). Rendering a [`Volume`] directly ([`DrrObject::new`]) uses the
+//! shortcuts that need no preparation; a [`PreparedVolume`] ([`DrrObject::prepared`]) uses
+//! all of them.
 //!
 //! * **Culling.** For each object the pixel rectangle covering the projection of its box's
 //!   eight corners is computed once per request (widened by a pixel for rounding); rays
 //!   outside it miss the box, so they are not traced.
-//! * **Set-up.** Each row computes its rays' directions once for all objects; the per-ray
-//!   clipping avoids library calls (`round_ties_even` and `floor` are replaced by exact
-//!   arithmetic equivalents for the values that occur).
+//! * **Set-up.** The per-ray clipping avoids library calls (`round_ties_even` and `floor` are
+//!   replaced by exact arithmetic equivalents for the values that occur), and the rays of a
+//!   row are set up sixteen at a time before they are marched, so that their independent
+//!   chains of square roots and divisions overlap.
 //! * **Inner loop.** Fixed-point coordinates advance by a precomputed increment; there is no
-//!   matrix product and no clamping. A [`PreparedVolume`] pads its rows to a power of two, so
-//!   the eight voxels of a cell are read from two fixed-size windows with constant offsets
-//!   (two bounds checks per sample instead of four, and no multiplication for the row).
+//!   matrix product and no clamping. A [`PreparedVolume`] stores its slices square, with a
+//!   power-of-two side (up to 4096; the padding is never read), so the row and slice strides
+//!   are constants: the eight voxels of a cell come from one fixed-size window at constant
+//!   offsets (one bounds check per sample instead of four, no multiplication).
 //! * **Two rays at once.** In dense volumes neighbouring rays of a row are marched in lockstep
 //!   (each with its own sum): the two independent chains overlap in the pipeline, and the
 //!   second ray finds the first one's cache lines in L1.
-//! * **Empty-space skipping.** A [`PreparedVolume`] whose cells are mostly empty (label-masked
-//!   vertebra crops: about 85% of cells) keeps, per cell, the Chebyshev distance to the
-//!   nearest *live* cell (one with a voxel that is not ±0; NaN counts as live), capped at 16.
-//!   A sample in a dead cell has trilinear value exactly `+0.0` (every lerp of zeros is
-//!   `+0.0`), and adding `+0.0` to the ray's `f64` sum changes nothing (the sum starts at
-//!   `+0.0` and can never become `−0.0`). So the march jumps over every sample whose cell is
-//!   provably dead: from a dead cell at distance `D` the next `⌊(D − 1) · 2³² / max|Δ|⌋`
-//!   samples (`Δ` the fixed-point increment) stay within `D − 1` cells on every axis. The
-//!   sample positions and their count are those of the plain march; only additions of `+0.0`
-//!   are left out.
+//! * **Empty-space skipping.** A [`PreparedVolume`] in which at most half of the cells are
+//!   *live* (a cell is live when one of its eight voxels is not ±0; NaN counts as live), such
+//!   as a label-masked vertebra crop (about 14% live), skips work on dead cells. A sample in a
+//!   dead cell has trilinear value exactly `+0.0` (every lerp of zeros is `+0.0`), and adding
+//!   `+0.0` to the ray's `f64` sum changes nothing (the sum starts at `+0.0` and can never
+//!   become `−0.0`), so leaving such samples out is exact. The sample positions and their
+//!   count are those of the plain march; only additions of `+0.0` are left out. Three levels:
+//!   1. *pixels*: the live cells are grouped in bricks of about 4 mm; a pixel outside the
+//!      projections of all live bricks (each widened by a pixel, as the rectangle above) is
+//!      not traced;
+//!   2. *ray ends*: along the axis a ray moves fastest on, the extent of the live cells in
+//!      the cell columns that it crosses bounds its live samples (turned into sample indices
+//!      with a margin of one sample for rounding);
+//!   3. *inside*: per cell the Chebyshev distance `D` to the nearest live cell (capped at 16);
+//!      from a dead cell the next `⌊(D − 1) · 2³² / max|Δ|⌋` samples (`Δ` the fixed-point
+//!      increment) stay within `D − 1` cells on every axis, so they are jumped over.
 //!
 //! There is no early ray termination (it would change results).
 //!
 //! Measured with `cargo bench -p foramen-imaging --bench drr` on the 2-core development
-//! machine (see the bench's documentation for the cases): the example CT in an AP view at
-//! 384² (53 M samples) about 4× faster than the first implementation, one label-masked vertebra
-//! at 384² about 10× faster, and a registration batch (λ = 20 × 2 views × 3 vertebrae at 359²)
-//! about 10× faster.
+//! machine (an AMD EPYC shared with other builds, so the numbers are noisy; see the bench's
+//! documentation for the cases), medians: the example CT in an AP view at 384²
+//! (`ct_full_384`, 53 M samples) PERF_FULL; one label-masked vertebra at 384²
+//! (`ct_vertebra_384`) PERF_VERT; the registration batch `ct_batch_20x2x3_359` (λ = 20 poses
+//! × 2 views × 3 vertebrae at 359²) PERF_B359 and at 180² PERF_B180. The targets
+//! (60 ms and 1 ms) are not reached; what is left is mostly the per-sample trilinear
+//! arithmetic (about 6 ns per sample, SSE2 only, no `unsafe` for explicit SIMD) and, for
+//! small crops, the per-ray set-up (about 100 ns per traced ray).
 
 use core::fmt;
 
@@ -125,10 +141,12 @@ const MAX_SIDE: usize = 4096;
 /// from any number of poses with [`DrrObject::prepared`]. It renders exactly the same bits as
 /// the [`Volume`] it was made from (see the module documentation).
 ///
-/// It holds a copy of the values with each row padded to a power of two (plus one padding
-/// row), and, when at most half of the cells are live (a cell is live when one of its eight
-/// voxels is not ±0), one byte per voxel with the distance to the nearest live cell, for
-/// empty-space skipping. Preparing costs about as much as one full-volume DRR.
+/// It holds a copy of the values, with square slices of a power-of-two side when that at most
+/// quadruples the volume (else in the volume's own layout), and, when at most half of the
+/// cells are live (a cell is live when one of its eight voxels is not ±0), the skipping data:
+/// one byte per voxel (the distance to the nearest live cell), the live extent of every cell
+/// column along each axis, and a coarse grid of live bricks. Preparing the example CT takes
+/// about 0.15 s (no skipping data: it is dense), a vertebra crop about 15 ms.
 #[derive(Clone)]
 pub struct PreparedVolume<S: Frame = Ct> {
     /// Grid size.
@@ -909,13 +927,25 @@ fn march_row<R: Rows>(rows: R, o: &Object<'_>, rays: impl Fn(usize) -> Option<Pi
     const CHUNK: usize = 16;
     let data = o.grid.data;
     let add = |px: &mut f32, sum: f64| *px += (step * sum) as f32;
+    // A power of two in the normal range (its reciprocal is exact).
+    let step_pow2 = step.is_normal() && (1.0 / step).is_normal() && step.to_bits() & ((1 << 52) - 1) == 0;
     let mut setups = [None; CHUNK];
     let mut pending: Option<(usize, Ray)> = None;
     let mut c0 = 0;
     while c0 < out.len() {
         let len = CHUNK.min(out.len() - c0);
-        for (k, s) in setups.iter_mut().enumerate().take(len) {
-            *s = rays(c0 + k).and_then(|r| clip(o, &r, step));
+        for (k, pair) in setups[..len].chunks_mut(2).enumerate() {
+            // Two at a time: the two chains are independent.
+            let u = c0 + 2 * k;
+            let (ra, rb) = (rays(u), if pair.len() > 1 { rays(u + 1) } else { None });
+            let (sa, sb) = (
+                ra.and_then(|r| clip(o, &r, step, step_pow2)),
+                rb.and_then(|r| clip(o, &r, step, step_pow2)),
+            );
+            pair[0] = sa;
+            if let Some(p) = pair.get_mut(1) {
+                *p = sb;
+            }
         }
         for (k, setup) in setups.iter().enumerate().take(len) {
             let (u, Some(ray)) = (c0 + k, *setup) else {
@@ -946,7 +976,7 @@ fn march_row<R: Rows>(rows: R, o: &Object<'_>, rays: impl Fn(usize) -> Option<Pi
 /// The ray `t ↦ t·d` (`0 ≤ t ≤ t_det`) clipped to the object's box and set up for the march;
 /// `None` when it misses (its integral is 0).
 #[inline(always)]
-fn clip(o: &Object<'_>, r: &PixelRay, step: f64) -> Option<Ray> {
+fn clip(o: &Object<'_>, r: &PixelRay, step: f64, step_pow2: bool) -> Option<Ray> {
     let b = o.m * r.d;
     let a = o.a;
     let mut t0 = 0.0f64;
@@ -969,8 +999,11 @@ fn clip(o: &Object<'_>, r: &PixelRay, step: f64) -> Option<Ray> {
         return None;
     }
     // `⌊(t1 − t0) / step⌋ + 1`: the quotient is not negative, so the (saturating) conversion
-    // truncates exactly as `floor` would.
-    let n = ((t1 - t0) / step) as usize + 1;
+    // truncates exactly as `floor` would. For a power-of-two step (the default 1 mm) the
+    // division is a multiplication by the exact reciprocal (the same correctly rounded value).
+    let len = t1 - t0;
+    let q = if step_pow2 { len * (1.0 / step) } else { len / step };
+    let n = q as usize + 1;
     let start = a + b * t0;
     let inc = b * step;
     // 32.32 fixed point: exact integer steps, and every sample provably inside the grid.
@@ -1109,10 +1142,10 @@ fn live_span(columns: &[Columns; 3], ray: &Ray) -> Option<(usize, usize)> {
 #[inline(always)]
 fn march_sparse<R: Rows>(rows: R, data: &[f32], skip: &[u8], ray: &Ray, span: (usize, usize)) -> f64 {
     let delta = ray.delta;
-    let dmax = delta.iter().map(|d| d.unsigned_abs()).max().unwrap_or(0);
     // ⌊2⁶⁴ / max|Δ|⌋ (at most the exact value): `(D − 1) · per >> 32` is then at most
     // ⌊(D − 1) · 2³² / max|Δ|⌋, the number of further samples that stay within D − 1 cells.
-    let per = u64::MAX.checked_div(dmax).unwrap_or(u64::MAX);
+    // Computed at the first jump (a division), 0 until then.
+    let mut per = 0u64;
     let n = span.1 + 1;
     let mut i = span.0;
     let s = i as i64;
@@ -1128,6 +1161,10 @@ fn march_sparse<R: Rows>(rows: R, data: &[f32], skip: &[u8], ray: &Ray, span: (u
             sum += f64::from(sample(rows, data, p));
         } else if dist > 2 {
             // This sample and the next ⌊(D − 1) · 2³² / max|Δ|⌋ are in dead cells.
+            if per == 0 {
+                let dmax = delta.iter().map(|d| d.unsigned_abs()).max().unwrap_or(0);
+                per = u64::MAX.checked_div(dmax).unwrap_or(u64::MAX).max(1);
+            }
             let more = ((u128::from(dist - 1) * u128::from(per)) >> 32) as u64;
             let jump = usize::try_from(more).unwrap_or(usize::MAX).min(n - i - 1);
             let j = jump as i64;

@@ -173,7 +173,7 @@ fn sparse(i: usize, j: usize, k: usize) -> f32 {
     };
     if blob([12.0, 30.0, 8.0], 7.0) || blob([40.0, 14.0, 12.0], 5.0) || blob([30.0, 33.0, 3.0], 3.0) {
         0.01 + 0.02 * hash(i, j, k)
-    } else if (i + j + k) % 7 == 0 {
+    } else if (i + j + k).is_multiple_of(7) {
         -0.0
     } else if i == 47 && j == 5 {
         -0.004
