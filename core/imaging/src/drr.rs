@@ -93,14 +93,21 @@
 //! There is no early ray termination (it would change results).
 //!
 //! Measured with `cargo bench -p foramen-imaging --bench drr` on the 2-core development
-//! machine (an AMD EPYC shared with other builds, so the numbers are noisy; see the bench's
-//! documentation for the cases), medians: the example CT in an AP view at 384²
-//! (`ct_full_384`, 53 M samples) PERF_FULL; one label-masked vertebra at 384²
-//! (`ct_vertebra_384`) PERF_VERT; the registration batch `ct_batch_20x2x3_359` (λ = 20 poses
-//! × 2 views × 3 vertebrae at 359²) PERF_B359 and at 180² PERF_B180. The targets
-//! (60 ms and 1 ms) are not reached; what is left is mostly the per-sample trilinear
-//! arithmetic (about 6 ns per sample, SSE2 only, no `unsafe` for explicit SIMD) and, for
-//! small crops, the per-ray set-up (about 100 ns per traced ray).
+//! machine (an AMD EPYC shared with other builds, load 4–6, so each run had about one core;
+//! see the bench's documentation for the cases), criterion medians of two runs, first
+//! implementation → this one, and in brackets the CPU time of all threads together:
+//!
+//! | case | before | after |
+//! | --- | --- | --- |
+//! | `ct_full_384` (example CT, AP, 53 M samples) | 0.70–1.08 s (0.67 s) | 0.45–0.76 s (0.44 s) |
+//! | `ct_vertebra_384` (label-masked L1) | 18.5–30.5 ms (18.4 ms) | 5.0–7.2 ms (5.0 ms) |
+//! | `ct_batch_20x2x3_359` (λ 20 × 2 views × 3 vertebrae) | 2.2–2.5 s (2.2 s) | 0.93–1.08 s (0.69 s) |
+//! | `ct_batch_20x2x3_180` | 0.56–0.86 s (0.56 s) | 0.20–0.32 s (0.20 s) |
+//!
+//! The targets (60 ms and 1 ms on two cores) are not reached. What is left is the
+//! per-sample trilinear arithmetic (about 8 ns per sample of the full CT: SSE2 only, and no
+//! explicit SIMD without `unsafe`) and, for small crops, the per-ray set-up (about 120 ns per
+//! traced ray: a square root and seven divisions whose results the specification fixes).
 
 use core::fmt;
 
