@@ -329,6 +329,24 @@ fn long_rows_use_the_plain_layout_and_match() {
     let pose = Pose::from_parts(Vector3::new(0.0, 0.0, 500.0) - r * centre, r);
     let lit = check(&g, &[(&vol, pose)], 0.3, "long rows");
     assert!(lit > 0);
+    // Rows too long for a square layout of reasonable size, mostly empty (skipping in the
+    // volume's own layout).
+    let vol = volume([3000, 3, 4], [0.05, 1.0, 1.0], |i, j, k| {
+        if (1000..1040).contains(&i) || (2500..2510).contains(&i) {
+            0.01 + hash(i, j, k)
+        } else {
+            0.0
+        }
+    });
+    assert!(PreparedVolume::new(&vol).skips_empty_space());
+    let centre = vol
+        .frame_from_voxel
+        .transform_point(&Point::new(51.0, 1.0, 1.5))
+        .coords
+        .coords;
+    let pose = Pose::from_parts(Vector3::new(0.0, 0.0, 500.0) - r * centre, r);
+    let lit = check(&g, &[(&vol, pose)], 0.3, "long sparse rows");
+    assert!(lit > 0);
 }
 
 #[test]
