@@ -173,7 +173,7 @@ fn sparse(i: usize, j: usize, k: usize) -> f32 {
     };
     if blob([12.0, 30.0, 8.0], 7.0) || blob([40.0, 14.0, 12.0], 5.0) || blob([30.0, 33.0, 3.0], 3.0) {
         0.01 + 0.02 * hash(i, j, k)
-    } else if (i + j + k) % 7 == 0 {
+    } else if (i + j + k).is_multiple_of(7) {
         -0.0
     } else if i == 47 && j == 5 {
         -0.004
@@ -328,6 +328,24 @@ fn long_rows_use_the_plain_layout_and_match() {
     let r = (r_vox * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), -std::f64::consts::FRAC_PI_2)).inverse();
     let pose = Pose::from_parts(Vector3::new(0.0, 0.0, 500.0) - r * centre, r);
     let lit = check(&g, &[(&vol, pose)], 0.3, "long rows");
+    assert!(lit > 0);
+    // Rows too long for a square layout of reasonable size, mostly empty (skipping in the
+    // volume's own layout).
+    let vol = volume([3000, 3, 4], [0.05, 1.0, 1.0], |i, j, k| {
+        if (1000..1040).contains(&i) || (2500..2510).contains(&i) {
+            0.01 + hash(i, j, k)
+        } else {
+            0.0
+        }
+    });
+    assert!(PreparedVolume::new(&vol).skips_empty_space());
+    let centre = vol
+        .frame_from_voxel
+        .transform_point(&Point::new(51.0, 1.0, 1.5))
+        .coords
+        .coords;
+    let pose = Pose::from_parts(Vector3::new(0.0, 0.0, 500.0) - r * centre, r);
+    let lit = check(&g, &[(&vol, pose)], 0.3, "long sparse rows");
     assert!(lit > 0);
 }
 
