@@ -31,3 +31,9 @@ cargo test --workspace
 
 echo "== guard teeth: each guard disabled in turn must be caught"
 cargo test --features guard-switches --test guard_teeth --test plan_checks
+
+echo "== reduced simulation study: 10 seeded trials of the single-view workflows (CI preset), gated"
+# The full study (1000 trials, every workflow) is `cargo run --release -- study` (README). This
+# reduced run uses the test profile's build (already compiled above) and fails on a regression
+# past the CI gate of sim/study/src/report.rs (ci_threshold).
+cargo run --profile test --quiet -- study --preset ci --trials 10 --workflows single --check ci --out target/study-ci

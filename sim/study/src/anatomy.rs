@@ -4,12 +4,12 @@
 
 use std::path::{Path, PathBuf};
 
-use foramen_imaging::labels::{EXAMPLE_CT_VERTEBRAE, HuToMu, LabelTable, LabelVolume, ObjectVolume, extract_objects};
 use foramen_imaging::drr::PreparedVolume;
+use foramen_imaging::labels::{EXAMPLE_CT_VERTEBRAE, HuToMu, LabelTable, LabelVolume, ObjectVolume, extract_objects};
 use foramen_imaging::nifti::read_nifti;
-use foramen_registration::workflows::VertebraObject;
 use foramen_imaging::volume::Volume;
 use foramen_imaging::xray::soft_tissue_background;
+use foramen_registration::workflows::VertebraObject;
 
 use crate::StudyError;
 
@@ -48,7 +48,11 @@ impl Anatomy {
     /// # Errors
     /// [`StudyError::Ct`] naming the file and the problem.
     pub fn load(dir: &Path, names: &[&str]) -> Result<Self, StudyError> {
-        let names: Vec<&str> = if names.is_empty() { EXAMPLE_CT_VERTEBRAE.to_vec() } else { names.to_vec() };
+        let names: Vec<&str> = if names.is_empty() {
+            EXAMPLE_CT_VERTEBRAE.to_vec()
+        } else {
+            names.to_vec()
+        };
         let ct_path = dir.join("cxr.nii.gz");
         let ct = read_nifti(&ct_path).map_err(|e| StudyError::Ct(format!("{}: {e}", ct_path.display())))?;
         let mask_path = dir.join("mask.nii.gz");

@@ -8,8 +8,8 @@ use foramen_imaging::device::DeviceModel;
 use foramen_imaging::drr::{DrrObject, DrrRequest, DrrSettings, PreparedVolume, render_batch};
 use foramen_imaging::image::Image;
 use foramen_imaging::xray::{SpineDeformation, XrayOutput, XraySettings, expose, random_spine_deformation};
-use foramen_registration::preprocess::log_transform;
 use foramen_registration::pipeline::{PreparedImage, Schedule};
+use foramen_registration::preprocess::log_transform;
 use foramen_registration::se3;
 use foramen_registration::workflows::{self, VertebraSettings};
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
@@ -124,10 +124,17 @@ impl StudyConfig {
     /// its accuracy is somewhat worse, and CI's thresholds say so (README).
     #[must_use]
     pub fn ci() -> Self {
-        let mut c = Self::default();
-        c.detector_scale = 0.25;
-        c.device_configs = 2;
-        for s in [&mut c.schedule, &mut c.rigid_spine, &mut c.vertebra.schedule, &mut c.device_refine] {
+        let mut c = Self {
+            detector_scale: 0.25,
+            device_configs: 2,
+            ..Self::default()
+        };
+        for s in [
+            &mut c.schedule,
+            &mut c.rigid_spine,
+            &mut c.vertebra.schedule,
+            &mut c.device_refine,
+        ] {
             for l in &mut s.levels {
                 l.population = l.population.min(12);
                 l.max_iterations = l.max_iterations.min(35);
@@ -233,7 +240,9 @@ pub struct Setup {
 /// Draws trial `index` of a study seeded with `study_seed`.
 #[must_use]
 pub fn sample(anatomy: &Anatomy, config: &StudyConfig, study_seed: u64, index: usize) -> Setup {
-    let seed = study_seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(index as u64);
+    let seed = study_seed
+        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        .wrapping_add(index as u64);
     let mut rng = StdRng::seed_from_u64(seed);
     let n = anatomy.vertebrae.len() as f64;
     let mut c = Vector3::zeros();
@@ -266,7 +275,11 @@ pub fn sample(anatomy: &Anatomy, config: &StudyConfig, study_seed: u64, index: u
     let [lo, hi] = config.side_view_deg;
     let a1 = (lo + rng.random::<f64>() * (hi - lo)) * DEG;
     let a2 = (lo + rng.random::<f64>() * (hi - lo)) * DEG;
-    let views = vec![Pose::identity_between(), orbital_view(&iso, a1), orbital_view(&iso, -a2)];
+    let views = vec![
+        Pose::identity_between(),
+        orbital_view(&iso, a1),
+        orbital_view(&iso, -a2),
+    ];
     // The device above the spine (towards the detector), its tube aimed down at the spine at
     // the oblique angle of a transforaminal approach (35° from the beam, turned a little), so
     // the tube is seen along its length rather than end-on.
@@ -275,7 +288,8 @@ pub fn sample(anatomy: &Anatomy, config: &StudyConfig, study_seed: u64, index: u
     )));
     let oblique = se3::axis_angle(&Vector3::y(), 35.0 * DEG);
     let dev_r = random_rotation(&mut rng, 15.0 * DEG) * oblique * down;
-    let dev_t = iso.coords.coords + Vector3::new(0.0, 0.0, -config.device_height_mm) + random_translation(&mut rng, 10.0);
+    let dev_t =
+        iso.coords.coords + Vector3::new(0.0, 0.0, -config.device_height_mm) + random_translation(&mut rng, 10.0);
     let device: Pose<Carm, Device> = Pose::from_parts(dev_t, dev_r);
     let mut configs = vec![Pose::identity()];
     for _ in 1..config.device_configs.max(1) {
@@ -474,7 +488,12 @@ pub fn simulate(anatomy: &Anatomy, model: &PreparedVolume<Device>, setup: &Setup
             objects: o,
         })
         .collect();
-    let dev_li = render_batch(&requests, &DrrSettings { step_mm: 0.5 * DEVICE_STEP_MM });
+    let dev_li = render_batch(
+        &requests,
+        &DrrSettings {
+            step_mm: 0.5 * DEVICE_STEP_MM,
+        },
+    );
     let nj = setup.configs.len();
     let spine = anatomy_li
         .iter()
@@ -491,7 +510,11 @@ pub fn simulate(anatomy: &Anatomy, model: &PreparedVolume<Device>, setup: &Setup
                     for (a, b) in sum.pixels.iter_mut().zip(&dev_li[k * nj + j].pixels) {
                         *a += *b;
                     }
-                    exposure(&sum, config, setup.noise_seed.wrapping_add(100 * k as u64 + 1 + j as u64))
+                    exposure(
+                        &sum,
+                        config,
+                        setup.noise_seed.wrapping_add(100 * k as u64 + 1 + j as u64),
+                    )
                 })
                 .collect()
         })
@@ -499,7 +522,10 @@ pub fn simulate(anatomy: &Anatomy, model: &PreparedVolume<Device>, setup: &Setup
     Images { spine, device }
 }
 
-fn registration_error(trial: usize, workflow: &'static str) -> impl Fn(foramen_registration::engine::RegistrationError) -> StudyError {
+fn registration_error(
+    trial: usize,
+    workflow: &'static str,
+) -> impl Fn(foramen_registration::engine::RegistrationError) -> StudyError {
     move |source| StudyError::Registration {
         trial,
         workflow,
@@ -512,6 +538,9 @@ fn device_error(truth: &Pose<Carm, Device>, est: &Pose<Carm, Device>) -> (f64, f
     (t, r / DEG)
 }
 
+/// The device workflows' rows and the C-arm views the multi-view registration recovered.
+pub type DeviceRows = (Vec<Row>, Vec<Pose<CarmView, Carm>>);
+
 /// The device workflows: single image, joint over the configurations (eq. 1), and multi-view
 /// (eq. 2). Returns the rows and the C-arm views the multi-view registration recovered.
 ///
@@ -523,7 +552,7 @@ pub fn device_workflows(
     setup: &Setup,
     config: &StudyConfig,
     images: &Images,
-) -> Result<(Vec<Row>, Vec<Pose<CarmView, Carm>>), StudyError> {
+) -> Result<DeviceRows, StudyError> {
     let g = detector(config);
     let mut schedule = config.schedule.clone();
     schedule.step_mm = DEVICE_STEP_MM;
@@ -532,7 +561,14 @@ pub fn device_workflows(
     let factors = schedule.factors();
     let e = |w| registration_error(setup.index, w);
     let prep = |img: &Image| {
-        PreparedImage::new(img, &g, config.crop_px, &factors, config.detector_scale, Pose::identity_between())
+        PreparedImage::new(
+            img,
+            &g,
+            config.crop_px,
+            &factors,
+            config.detector_scale,
+            Pose::identity_between(),
+        )
     };
     let per_view: Vec<Vec<PreparedImage>> = images
         .device
@@ -627,7 +663,14 @@ pub fn spine_workflows(
     let g = detector(config);
     let factors = config.schedule.factors();
     let prep = |i: usize, view: Pose<CarmView, Carm>| {
-        PreparedImage::new(&images.spine[i], &g, config.crop_px, &factors, config.detector_scale, view)
+        PreparedImage::new(
+            &images.spine[i],
+            &g,
+            config.crop_px,
+            &factors,
+            config.detector_scale,
+            view,
+        )
     };
     let err = |w| registration_error(setup.index, w);
     let single = vec![prep(0, Pose::identity_between()).map_err(err("prepare"))?];
@@ -649,8 +692,15 @@ pub fn spine_workflows(
     for (name_rigid, name_vbv, imgs) in cases.into_iter().take(n) {
         let t0 = Instant::now();
         let context = &anatomy.prepared_background;
-        let rigid = workflows::rigid_spine(imgs, &verts, Some(context), setup.spine_init, &config.rigid_spine, setup.seed)
-            .map_err(err(name_rigid))?;
+        let rigid = workflows::rigid_spine(
+            imgs,
+            &verts,
+            Some(context),
+            setup.spine_init,
+            &config.rigid_spine,
+            setup.seed,
+        )
+        .map_err(err(name_rigid))?;
         let t_rigid = t0.elapsed().as_secs_f64();
         let est = vec![rigid.pose; verts.len()];
         rows.push(summarise(
@@ -670,7 +720,7 @@ pub fn spine_workflows(
             &config.vertebra,
             setup.seed.wrapping_add(7),
         )
-            .map_err(err(name_vbv))?;
+        .map_err(err(name_vbv))?;
         let t_vbv = t_rigid + t1.elapsed().as_secs_f64();
         rows.push(summarise(
             name_vbv,

@@ -21,12 +21,17 @@ fn row(workflow: &str, trial: usize, t: f64, r: f64) -> Row {
 
 #[test]
 fn csv_round_trips_and_bad_lines_are_named() {
-    let rows = vec![row("multi_view_vertebra", 0, 0.25, 0.3), row("multi_view_device", 1, 0.1, 0.2)];
+    let rows = vec![
+        row("multi_view_vertebra", 0, 0.25, 0.3),
+        row("multi_view_device", 1, 0.1, 0.2),
+    ];
     let back = from_csv(&to_csv(&rows), "x.csv").unwrap();
     assert_eq!(back.len(), 2);
     assert_eq!(back[1].workflow, "multi_view_device");
     assert!((back[0].trans_mm - 0.25).abs() < 1e-6);
-    let err = from_csv(&format!("{}\nfoo,1,2,3\n", report::CSV_HEADER), "bad.csv").unwrap_err().to_string();
+    let err = from_csv(&format!("{}\nfoo,1,2,3\n", report::CSV_HEADER), "bad.csv")
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("bad.csv") && err.contains("line 2"), "{err}");
     let err = from_csv("nonsense\n", "h.csv").unwrap_err().to_string();
     assert!(err.contains("h.csv") && err.contains("header"), "{err}");
@@ -49,7 +54,9 @@ fn shards_merge_in_order_and_duplicates_are_refused() {
 
 #[test]
 fn summaries_and_thresholds() {
-    let rows: Vec<Row> = (0..10).map(|i| row("multi_view_vertebra", i, 0.2 + 0.02 * i as f64, 0.3)).collect();
+    let rows: Vec<Row> = (0..10)
+        .map(|i| row("multi_view_vertebra", i, 0.2 + 0.02 * i as f64, 0.3))
+        .collect();
     let s = summarise(&rows);
     assert_eq!(s.len(), 1);
     assert_eq!(s[0].n, 10);
