@@ -14,6 +14,7 @@
 #![forbid(unsafe_code)]
 
 pub mod chain;
+pub mod compare;
 pub mod foxglove;
 pub mod inspect;
 pub mod reader;

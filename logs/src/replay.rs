@@ -2,10 +2,10 @@
 //! input in logged order, and compare every output with the log, byte for byte.
 
 use foramen_controller::Controller;
-use serde::Serialize;
 
+use crate::compare::encodes_to;
 use crate::reader::ProcedureLog;
-use crate::schema::{self, CommandRecord, TraceRecord};
+use crate::schema::{CommandRecord, TraceRecord};
 
 /// Where a replay first differed from the log.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -49,10 +49,6 @@ impl ReplayReport {
     }
 }
 
-fn bytes<T: Serialize>(v: &T) -> Vec<u8> {
-    schema::encode(v)
-}
-
 /// Replays a log. Never panics; a divergence is reported, not raised.
 #[must_use]
 pub fn replay(log: &ProcedureLog) -> ReplayReport {
@@ -87,8 +83,7 @@ pub fn replay(log: &ProcedureLog) -> ReplayReport {
                 command: cmd,
             };
             match log.commands.get(ci) {
-                Some((m, exp)) if m.payload == bytes(&got) => {
-                    let _ = exp;
+                Some((m, _)) if encodes_to(&got, &m.payload) => {
                     ci += 1;
                     report.commands += 1;
                 }
@@ -111,7 +106,7 @@ pub fn replay(log: &ProcedureLog) -> ReplayReport {
                 trace: t,
             };
             match log.traces.get(ti) {
-                Some((m, _)) if m.payload == bytes(&got) => {
+                Some((m, _)) if encodes_to(&got, &m.payload) => {
                     ti += 1;
                     report.traces += 1;
                 }

@@ -238,11 +238,10 @@ pub enum DecodeError {
 /// Decodes a payload and checks it is canonical: decode → re-encode must give the same bytes.
 pub fn decode_canonical<T: Serialize + for<'de> Deserialize<'de>>(bytes: &[u8]) -> Result<T, DecodeError> {
     let value: T = postcard::from_bytes(bytes)?;
-    let again = encode(&value);
-    if again != bytes {
+    if !crate::compare::encodes_to(&value, bytes) {
         return Err(DecodeError::NotCanonical {
             original: bytes.len(),
-            reencoded: again.len(),
+            reencoded: encode(&value).len(),
         });
     }
     Ok(value)

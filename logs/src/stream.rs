@@ -4,7 +4,7 @@
 //! recomputes the hash chain (checkpoints and head), rebuilds the controller from the logged
 //! configuration and replays every input as it is read, comparing each logged output with the
 //! replayed one byte for byte. Nothing but the controller, a queue of the current input's
-//! outputs and one encode buffer is kept, so a 30-minute procedure replays in the memory of a
+//! outputs is kept, so a 30-minute procedure replays in the memory of a
 //! short one. [`crate::replay()`] does the same on an already decoded [`crate::ProcedureLog`].
 
 use std::collections::{BTreeMap, VecDeque};
@@ -12,14 +12,14 @@ use std::collections::{BTreeMap, VecDeque};
 use foramen_controller::Controller;
 use foramen_controller::output::{Command, Trace};
 use mcap::records::Record;
-use serde::Serialize;
 
 use crate::chain::HashChain;
+use crate::compare::encodes_to;
 use crate::inspect::ChainBreak;
 use crate::reader::{ReadError, scan};
 use crate::replay::{Divergence, ReplayReport};
 use crate::schema::{
-    self, ChainCheckpoint, Channel, CommandRecord, DecodeError, DigestRecord, InputRecord, PROFILE, TraceRecord,
+    self, ChainCheckpoint, Channel, CommandRecord, DigestRecord, InputRecord, PROFILE, TraceRecord,
 };
 
 /// The verdict of one streaming pass.
@@ -50,40 +50,8 @@ struct State {
     last_input: Option<(u64, u64)>,
     last_digest_ok: Option<u64>,
     report: ReplayReport,
-    buf: Vec<u8>,
     messages: u64,
     checkpoints: u64,
-}
-
-/// Decodes `bytes`, requiring the canonical encoding (re-encoded into `buf`, no allocation once
-/// `buf` has grown).
-fn decode<T: Serialize + for<'de> serde::Deserialize<'de>>(bytes: &[u8], buf: &mut Vec<u8>) -> Result<T, DecodeError> {
-    let value: T = postcard::from_bytes(bytes)?;
-    buf.clear();
-    let again = postcard::to_extend(&value, std::mem::take(buf)).map_err(DecodeError::Postcard)?;
-    let same = again.as_slice() == bytes;
-    let reencoded = again.len();
-    *buf = again;
-    if !same {
-        return Err(DecodeError::NotCanonical {
-            original: bytes.len(),
-            reencoded,
-        });
-    }
-    Ok(value)
-}
-
-/// True when `value` encodes to exactly `bytes`.
-fn encodes_to<T: Serialize>(value: &T, bytes: &[u8], buf: &mut Vec<u8>) -> bool {
-    buf.clear();
-    match postcard::to_extend(value, std::mem::take(buf)) {
-        Ok(v) => {
-            let same = v.as_slice() == bytes;
-            *buf = v;
-            same
-        }
-        Err(_) => false,
-    }
 }
 
 impl State {
@@ -135,11 +103,11 @@ impl State {
         let replaying = self.report.divergence.is_none();
         match c {
             Channel::Config => {
-                let config = decode(payload, &mut self.buf).map_err(bad)?;
+                let config = schema::decode_canonical(payload).map_err(bad)?;
                 self.controller = Some(Controller::new(config));
             }
             Channel::Input => {
-                let rec: InputRecord = decode(payload, &mut self.buf).map_err(bad)?;
+                let rec: InputRecord = schema::decode_canonical(payload).map_err(bad)?;
                 if !replaying {
                     return Ok(());
                 }
@@ -158,13 +126,13 @@ impl State {
                 self.report.inputs += 1;
             }
             Channel::Image => {
-                let _: schema::ImageRecord = decode(payload, &mut self.buf).map_err(bad)?;
+                let _: schema::ImageRecord = schema::decode_canonical(payload).map_err(bad)?;
             }
             Channel::Command | Channel::Trace => {
                 let logged_index;
                 let logged_debug;
                 if c == Channel::Command {
-                    let r: CommandRecord = decode(payload, &mut self.buf).map_err(bad)?;
+                    let r: CommandRecord = schema::decode_canonical(payload).map_err(bad)?;
                     logged_index = r.input_index;
                     logged_debug = move || format!("{r:?}");
                     if !replaying {
@@ -177,7 +145,7 @@ impl State {
                                 input_index: index,
                                 command: cmd.clone(),
                             };
-                            if logged_index == index && encodes_to(&got, payload, &mut self.buf) {
+                            if logged_index == index && encodes_to(&got, payload) {
                                 self.pending.pop_front();
                                 self.report.commands += 1;
                             } else {
@@ -191,7 +159,7 @@ impl State {
                         None => self.diverge("command", self.report.commands, logged_debug(), "<none>".into()),
                     }
                 } else {
-                    let r: TraceRecord = decode(payload, &mut self.buf).map_err(bad)?;
+                    let r: TraceRecord = schema::decode_canonical(payload).map_err(bad)?;
                     logged_index = r.input_index;
                     let logged_debug = move || format!("{r:?}");
                     if !replaying {
@@ -204,7 +172,7 @@ impl State {
                                 input_index: index,
                                 trace: t.clone(),
                             };
-                            if logged_index == index && encodes_to(&got, payload, &mut self.buf) {
+                            if logged_index == index && encodes_to(&got, payload) {
                                 self.pending.pop_front();
                                 self.report.traces += 1;
                             } else {
@@ -220,7 +188,7 @@ impl State {
                 }
             }
             Channel::Digest => {
-                let d: DigestRecord = decode(payload, &mut self.buf).map_err(bad)?;
+                let d: DigestRecord = schema::decode_canonical(payload).map_err(bad)?;
                 if !replaying {
                     return Ok(());
                 }
@@ -240,7 +208,7 @@ impl State {
                 }
             }
             Channel::Chain => {
-                let cp: ChainCheckpoint = decode(payload, &mut self.buf).map_err(bad)?;
+                let cp: ChainCheckpoint = schema::decode_canonical(payload).map_err(bad)?;
                 self.checkpoints += 1;
                 if self.chain_break.is_none() {
                     if cp.count == self.chain.count() && cp.head == self.chain.head() {
@@ -280,7 +248,6 @@ pub fn replay_stream(bytes: &[u8]) -> Result<StreamVerdict, ReadError> {
             digests: 0,
             divergence: None,
         },
-        buf: Vec::with_capacity(8192),
         messages: 0,
         checkpoints: 0,
     };

@@ -11,7 +11,7 @@ use crate::config::{ControllerConfig, MAX_CONFIGS, MAX_IMAGES, Plan};
 use crate::event::{
     Event, ImageArrived, ImageKind, InjectorState, Operator, RegistrationResult, RobotMode, RobotState, TrackerSample,
 };
-use crate::kinematics::{JointLimits, Kinematics};
+use crate::kinematics::{BalancedJacobian, JointLimits, Kinematics};
 use crate::output::{
     Cause, Command, Decision, GuardRecord, Hazard, InputFault, PlanCheck, Quantity, RegistrationCheck, StopCause,
     TipSetpoint, Trace,
@@ -2063,13 +2063,14 @@ impl Controller {
         let twist = Vector6::new(v_rb.v.x, v_rb.v.y, v_rb.v.z, w_rb.x, w_rb.y, w_rb.z);
         let chain = self.chain?;
         let j = self.kin.jacobian(&s.q, &chain.flange_from_tip);
-        let manip = Kinematics::manipulability(&j);
+        let balanced = BalancedJacobian::new(&j);
+        let manip = balanced.manipulability();
         let manip_min = self.config.guards.manipulability_min;
         if manip < manip_min && self.enabled(Hazard::H10Joint) {
             self.hold(Hazard::H10Joint, Quantity::Manipulability, 0, manip, manip_min);
             return None;
         }
-        let Some(qd) = Kinematics::dls_solve(&j, &twist, &self.config.motion.dls) else {
+        let Some(qd) = balanced.dls_solve(&twist, &self.config.motion.dls) else {
             self.hold(Hazard::H10Joint, Quantity::Manipulability, 1, manip, manip_min);
             return None;
         };

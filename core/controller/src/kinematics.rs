@@ -23,6 +23,8 @@ use foramen_geometry::nalgebra::{Isometry3, Matrix6, Quaternion, Translation3, U
 use foramen_geometry::{Flange, Frame, NeedleTip, Pose, RobotBase};
 use serde::{Deserialize, Serialize};
 
+use crate::linalg::{self, M6};
+
 /// Characteristic length (mm) used to balance the Jacobian's linear rows against its angular
 /// rows: linear velocities are divided by it, so a 1 m/s tip speed weighs the same as 1 rad/s.
 /// One metre is the order of magnitude of the UR10's reach (1300 mm), which keeps the scaled
@@ -301,7 +303,8 @@ pub fn pose_error<F: Frame>(target: &Pose<RobotBase, F>, current: &Pose<RobotBas
 
 /// The transform of one standard DH link, `Rz(θ) · Tz(d) · Tx(a) · Rx(α)`.
 fn dh_link(theta: f64, d: f64, a: f64, (sa, ca): (f64, f64)) -> Isometry3<f64> {
-    let (sh, ch) = (libm::sin(0.5 * theta), libm::cos(0.5 * theta));
+    // `sincos` is bit-identical to separate `sin` and `cos` calls, with one argument reduction.
+    let (sh, ch) = libm::sincos(0.5 * theta);
     // Double-angle identities: two transcendental calls per link instead of four.
     let (st, ct) = (2.0 * sh * ch, (ch - sh) * (ch + sh));
     // Rz(θ)·Rx(α) as a quaternion: (cos θ/2, 0, 0, sin θ/2) ⊗ (cos α/2, sin α/2, 0, 0).
@@ -309,15 +312,67 @@ fn dh_link(theta: f64, d: f64, a: f64, (sa, ca): (f64, f64)) -> Isometry3<f64> {
     Isometry3::from_parts(Translation3::new(a * ct, a * st, d), rotation)
 }
 
-/// The Jacobian with its linear rows divided by [`CHARACTERISTIC_LENGTH_MM`].
-fn scaled(j: &Matrix6<f64>) -> Matrix6<f64> {
-    let mut s = *j;
-    for r in 0..3 {
-        for c in 0..6 {
-            s[(r, c)] /= CHARACTERISTIC_LENGTH_MM;
+/// The dimensionally balanced Jacobian of one posture (linear rows divided by
+/// [`CHARACTERISTIC_LENGTH_MM`]) with its manipulability, computed once and shared by the
+/// singularity guard and the velocity solve of a control cycle.
+/// [`Kinematics::manipulability`] and [`Kinematics::dls_solve`] are this type's methods on a
+/// fresh value.
+#[derive(Copy, Clone, Debug)]
+pub struct BalancedJacobian {
+    /// The scaled Jacobian, row-major.
+    s: M6,
+    /// `|det s|`, or NaN when the Jacobian is not finite.
+    w: f64,
+}
+
+impl BalancedJacobian {
+    /// Balances the raw Jacobian `j` of [`Kinematics::jacobian`] and takes its determinant.
+    #[must_use]
+    pub fn new(j: &Matrix6<f64>) -> Self {
+        let mut s = [[0.0; 6]; 6];
+        let mut finite = true;
+        for (r, row) in s.iter_mut().enumerate() {
+            for (c, x) in row.iter_mut().enumerate() {
+                let v = j[(r, c)];
+                finite &= v.is_finite();
+                *x = if r < 3 { v / CHARACTERISTIC_LENGTH_MM } else { v };
+            }
         }
+        let w = if finite { linalg::abs_det(s) } else { f64::NAN };
+        Self { s, w }
     }
-    s
+
+    /// Yoshikawa's manipulability of the balanced Jacobian (see
+    /// [`Kinematics::manipulability`]); NaN when the Jacobian is not finite.
+    #[must_use]
+    pub fn manipulability(&self) -> f64 {
+        self.w
+    }
+
+    /// The damped-least-squares joint rates for `twist` (see [`Kinematics::dls_solve`]).
+    #[must_use]
+    pub fn dls_solve(&self, twist: &Vector6<f64>, params: &DlsParams) -> Option<Vector6<f64>> {
+        if self.w.is_nan() || !twist.iter().all(|v| v.is_finite()) {
+            return None;
+        }
+        let w = self.w;
+        let w0 = params.manipulability_threshold;
+        let lambda_sq = if w >= w0 {
+            0.0
+        } else {
+            let r = w / w0;
+            params.lambda_max * params.lambda_max * (1.0 - r * r)
+        };
+        if !lambda_sq.is_finite() {
+            return None;
+        }
+        let mut v = [twist[0], twist[1], twist[2], twist[3], twist[4], twist[5]];
+        for x in v.iter_mut().take(3) {
+            *x /= CHARACTERISTIC_LENGTH_MM;
+        }
+        let qd = linalg::dls(&self.s, &v, lambda_sq)?;
+        qd.iter().all(|c| c.is_finite()).then(|| Vector6::from(qd))
+    }
 }
 
 impl Kinematics {
@@ -407,10 +462,7 @@ impl Kinematics {
     /// tool offset. A non-finite Jacobian gives NaN.
     #[must_use]
     pub fn manipulability(j: &Matrix6<f64>) -> f64 {
-        if !j.iter().all(|v| v.is_finite()) {
-            return f64::NAN;
-        }
-        libm::fabs(scaled(j).determinant())
+        BalancedJacobian::new(j).manipulability()
     }
 
     /// Damped-least-squares joint rates for a desired tool twist: `θ̇ = Jᵀ (J Jᵀ + λ² I)⁻¹ v`,
@@ -423,29 +475,7 @@ impl Kinematics {
     /// the system cannot be factorised (singular with no damping).
     #[must_use]
     pub fn dls_solve(j: &Matrix6<f64>, twist: &Vector6<f64>, params: &DlsParams) -> Option<Vector6<f64>> {
-        if !j.iter().chain(twist.iter()).all(|v| v.is_finite()) {
-            return None;
-        }
-        let s = scaled(j);
-        let w = libm::fabs(s.determinant());
-        let w0 = params.manipulability_threshold;
-        let lambda_sq = if w >= w0 {
-            0.0
-        } else {
-            let r = w / w0;
-            params.lambda_max * params.lambda_max * (1.0 - r * r)
-        };
-        if !lambda_sq.is_finite() {
-            return None;
-        }
-        let mut v = *twist;
-        for r in 0..3 {
-            v[r] /= CHARACTERISTIC_LENGTH_MM;
-        }
-        let a = s * s.transpose() + Matrix6::identity() * lambda_sq;
-        let y = a.cholesky()?.solve(&v);
-        let qd = s.transpose() * y;
-        qd.iter().all(|c| c.is_finite()).then_some(qd)
+        BalancedJacobian::new(j).dls_solve(twist, params)
     }
 
     /// Inverse kinematics by iterated damped least squares from `seed`.

@@ -22,6 +22,7 @@ pub mod config;
 mod controller;
 pub mod event;
 pub mod kinematics;
+mod linalg;
 pub mod output;
 pub mod permit;
 pub mod phase;

@@ -1,0 +1,203 @@
+//! Fixed-size 6×6 kernels of the control cycle: the determinant and the damped-least-squares
+//! solve of [`crate::kinematics::Kinematics`], on plain row-major arrays.
+//!
+//! They perform exactly the floating-point operations, in exactly the order, of the nalgebra
+//! 0.35 routines they replace (`LU::new(..).determinant()`, `S·Sᵀ + λ²·I`, `Cholesky::new`,
+//! `Cholesky::solve`, `Sᵀ·y`), so every result is bit-identical to theirs; what they drop is the
+//! generic, dynamically-sized view machinery, which cost several times the arithmetic at this
+//! size. The unit tests compare both bit for bit. Rust never contracts `a * b + c` into a fused
+//! multiply-add, so the order written is the order executed on every target.
+
+/// A 6×6 matrix, row-major: `m[row][column]`.
+pub(crate) type M6 = [[f64; 6]; 6];
+
+/// `|det a|` by Gaussian elimination with partial pivoting, as nalgebra's `LU::new` followed by
+/// `LU::determinant` (pivot: the first row of largest magnitude; a zero column is skipped; the
+/// multipliers are scaled by the reciprocal of the pivot; the determinant is the product of the
+/// diagonal from the first row down). The sign of the permutation is dropped.
+pub(crate) fn abs_det(mut a: M6) -> f64 {
+    for i in 0..6 {
+        let mut piv = i;
+        let mut max = libm::fabs(a[i][i]);
+        for (r, row) in a.iter().enumerate().skip(i + 1) {
+            let v = libm::fabs(row[i]);
+            if v > max {
+                max = v;
+                piv = r;
+            }
+        }
+        let diag = a[piv][i];
+        if diag == 0.0 {
+            continue;
+        }
+        // Columns left of `i` hold multipliers that no later step reads: swapping whole rows is
+        // the same as nalgebra's separate swaps.
+        a.swap(i, piv);
+        let inv_diag = 1.0 / diag;
+        let pivot_row = a[i];
+        for row in a.iter_mut().skip(i + 1) {
+            let coeff = row[i] * inv_diag;
+            row[i] = coeff;
+            for k in i + 1..6 {
+                row[k] = -pivot_row[k] * coeff + row[k];
+            }
+        }
+    }
+    let mut det = 1.0;
+    for (i, row) in a.iter().enumerate() {
+        det *= row[i];
+    }
+    libm::fabs(det)
+}
+
+/// `θ̇ = Sᵀ (S Sᵀ + λ² I)⁻¹ v` by Cholesky, as nalgebra's
+/// `(s * s.transpose() + Matrix6::identity() * lambda_sq).cholesky()?.solve(&v)` followed by
+/// `s.transpose() * y`. `None` when the Cholesky factorisation fails (a pivot that is zero,
+/// negative or NaN).
+pub(crate) fn dls(s: &M6, v: &[f64; 6], lambda_sq: f64) -> Option<[f64; 6]> {
+    // Lower triangle of A = S Sᵀ + λ² I (the only part the factorisation reads): each entry is
+    // the left-to-right sum of products, then the identity term (0 off the diagonal) is added.
+    let mut m = [[0.0f64; 6]; 6];
+    for r in 0..6 {
+        for c in 0..=r {
+            let mut acc = s[r][0] * s[c][0];
+            for k in 1..6 {
+                acc = s[r][k] * s[c][k] + acc;
+            }
+            m[r][c] = acc + if r == c { lambda_sq } else { 0.0 };
+        }
+    }
+    // Cholesky–Crout by columns, in place in the lower triangle.
+    for j in 0..6 {
+        for k in 0..j {
+            let factor = -m[j][k];
+            for row in m.iter_mut().skip(j) {
+                row[j] = factor * row[k] + row[j];
+            }
+        }
+        let diag = m[j][j];
+        if diag == 0.0 || !(diag >= 0.0) {
+            return None;
+        }
+        let denom = libm::sqrt(diag);
+        m[j][j] = denom;
+        for row in m.iter_mut().skip(j + 1) {
+            row[j] /= denom;
+        }
+    }
+    // L y = v (forward), then Lᵀ x = y (backward).
+    let mut y = *v;
+    for i in 0..6 {
+        let coeff = y[i] / m[i][i];
+        y[i] = coeff;
+        for r in i + 1..6 {
+            y[r] = -coeff * m[r][i] + y[r];
+        }
+    }
+    for i in (0..6).rev() {
+        let mut dot = 0.0;
+        for k in i + 1..6 {
+            dot += m[k][i] * y[k];
+        }
+        y[i] = (y[i] - dot) / m[i][i];
+    }
+    // θ̇ = Sᵀ y.
+    let mut qd = [0.0; 6];
+    for (c, out) in qd.iter_mut().enumerate() {
+        let mut acc = s[0][c] * y[0];
+        for k in 1..6 {
+            acc = s[k][c] * y[k] + acc;
+        }
+        *out = acc;
+    }
+    Some(qd)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{M6, abs_det, dls};
+    use nalgebra::{Matrix6, Vector6};
+
+    /// A deterministic pseudo-random stream in [-1, 1).
+    struct Lcg(u64);
+    impl Lcg {
+        fn next(&mut self) -> f64 {
+            self.0 = self
+                .0
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            ((self.0 >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+        }
+    }
+
+    fn rows(m: &Matrix6<f64>) -> M6 {
+        let mut a = [[0.0; 6]; 6];
+        for (r, row) in a.iter_mut().enumerate() {
+            for (c, x) in row.iter_mut().enumerate() {
+                *x = m[(r, c)];
+            }
+        }
+        a
+    }
+
+    fn bits(x: &[f64]) -> [u64; 6] {
+        let mut b = [0; 6];
+        for (o, v) in b.iter_mut().zip(x) {
+            *o = v.to_bits();
+        }
+        b
+    }
+
+    /// Random matrices, some with repeated rows, zero columns or tiny entries (pivoting and the
+    /// degenerate paths).
+    fn matrices() -> impl Iterator<Item = Matrix6<f64>> {
+        let mut rng = Lcg(7);
+        (0..4000).map(move |n| {
+            let mut m = Matrix6::from_fn(|_, _| rng.next());
+            match n % 8 {
+                1 => {
+                    let row = m.row(2).into_owned();
+                    m.set_row(4, &row);
+                }
+                2 => m.set_column(3, &Vector6::zeros()),
+                3 => m *= 1e-160,
+                4 => {
+                    for r in 0..3 {
+                        for c in 0..6 {
+                            m[(r, c)] *= 800.0;
+                        }
+                    }
+                }
+                5 => m[(0, 0)] = 0.0,
+                _ => {}
+            }
+            m
+        })
+    }
+
+    #[test]
+    fn abs_det_is_bit_identical_to_nalgebra_lu() {
+        for m in matrices() {
+            let ours = abs_det(rows(&m));
+            let theirs = libm::fabs(m.determinant());
+            assert_eq!(ours.to_bits(), theirs.to_bits(), "{m}: {ours} vs {theirs}");
+        }
+    }
+
+    #[test]
+    fn dls_is_bit_identical_to_nalgebra_cholesky() {
+        let mut rng = Lcg(11);
+        for (n, m) in matrices().enumerate() {
+            let v = Vector6::from_fn(|_, _| rng.next() * 3.0);
+            let lambda_sq = if n % 3 == 0 { 0.0 } else { rng.next().abs() * 0.0025 };
+            let ours = dls(&rows(&m), &[v[0], v[1], v[2], v[3], v[4], v[5]], lambda_sq);
+            let a = m * m.transpose() + Matrix6::identity() * lambda_sq;
+            let theirs = a.cholesky().map(|c| m.transpose() * c.solve(&v));
+            match (ours, theirs) {
+                (Some(o), Some(t)) => assert_eq!(bits(&o), bits(t.as_slice()), "{m}"),
+                (None, None) => {}
+                (o, t) => panic!("{m}: {o:?} vs {t:?}"),
+            }
+        }
+    }
+}
