@@ -27,8 +27,10 @@ impl Flavor for Compare<'_> {
 
     #[inline]
     fn try_extend(&mut self, data: &[u8]) -> postcard::Result<()> {
+        // The pieces are varints and floats (1 to 10 bytes): a byte loop beats a call to
+        // `memcmp`.
         match self.rest.split_at_checked(data.len()) {
-            Some((head, rest)) if head == data => {
+            Some((head, rest)) if head.iter().zip(data).all(|(a, b)| a == b) => {
                 self.rest = rest;
                 Ok(())
             }

@@ -665,7 +665,7 @@ pub fn export_foxglove<W: Write + Seek>(log: &ProcedureLog, out: W) -> Result<Ex
 
     let t0 = log.inputs.first().map_or(0, |(m, _)| m.log_time);
     let first_plan = log.inputs.iter().find_map(|(_, r)| match &r.input {
-        Input::Event(Event::LoadPlan(p)) => Some(p),
+        Input::Event(Event::LoadPlan(p)) => Some(&**p),
         _ => None,
     });
     let needle_mm = first_plan

@@ -20,7 +20,7 @@ use foramen_controller::config::ControllerConfig;
 use foramen_controller::event::Input;
 use foramen_controller::output::{Command, Trace};
 
-use crate::schema::{ImageRecord, InputRecord};
+use crate::schema::{self, ImageRecord, InputRecord};
 use crate::writer::{LogError, LogMeta, LogSummary, LogWriter};
 
 /// When the writer thread calls `fsync`.
@@ -160,7 +160,7 @@ impl Recorder {
             now,
             Box::new(InputRecord {
                 index,
-                input: input.clone(),
+                input: schema::logged_input(input),
             }),
         ))?;
         self.next_input += 1;

@@ -10,7 +10,8 @@
 //! covers neither the frame-typed geometry, which serialises through hand-written impls, nor
 //! nalgebra 0.35.)
 
-use foramen_controller::config::ControllerConfig;
+use foramen_controller::config::{ControllerConfig, Plan};
+use foramen_controller::event::{Input, RegistrationResult};
 use foramen_controller::output::{Command, Trace};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -99,7 +100,17 @@ impl Channel {
 }
 
 /// One controller input (`handle_event` or `handle_timeout`); `now` is the MCAP `log_time`.
-pub use foramen_controller::event::Input as LoggedInput;
+///
+/// The controller's [`Input`], with the plan and the registration result boxed: the same bytes
+/// as the inline form (serde encodes a box as its content), but a decoded input is a hundred-odd
+/// bytes instead of five kilobytes, which is what a log of a whole procedure holds per input.
+pub type LoggedInput = Input<Box<Plan>, Box<RegistrationResult>>;
+
+/// The logged form of a controller input (boxes the plan or registration result it carries).
+#[must_use]
+pub fn logged_input(input: &Input) -> LoggedInput {
+    input.convert(|p| Box::new(p.clone()), |r| Box::new(r.clone()))
+}
 
 /// Payload of `/in/input`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

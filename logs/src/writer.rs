@@ -9,6 +9,7 @@ use foramen_controller::event::Input;
 use foramen_controller::output::{Command, Trace};
 use mcap::records::{MessageHeader, Metadata};
 use mcap::{Attachment, WriteOptions, Writer};
+use serde::Serialize;
 
 use crate::chain::HashChain;
 use crate::schema::{
@@ -192,14 +193,15 @@ impl<W: Write + Seek> LogWriter<W> {
         Ok(())
     }
 
-    /// Records one controller input (before it is handled); returns its index.
-    pub fn input(&mut self, now: u64, input: &Input) -> Result<u64, LogError> {
+    /// Records one controller input (before it is handled); returns its index. The plan or
+    /// registration result may be inline or boxed ([`schema::LoggedInput`]): the bytes are the
+    /// same.
+    pub fn input<P: Serialize, R: Serialize>(&mut self, now: u64, input: &Input<P, R>) -> Result<u64, LogError> {
         let index = self.inputs;
-        let record = InputRecord {
-            index,
-            input: input.clone(),
-        };
-        self.input_record(now, &record)?;
+        // The bytes of an `InputRecord` (fields in order), without cloning the input.
+        let bytes = schema::encode(&(index, input));
+        self.write(Channel::Input, now, now, &bytes)?;
+        self.inputs += 1;
         Ok(index)
     }
 

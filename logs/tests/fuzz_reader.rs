@@ -178,7 +178,12 @@ fn payload_for(c: Channel) -> BoxedStrategy<Vec<u8>> {
                 .boxed()
         }
         Channel::Input => (any::<u64>(), common::input())
-            .prop_map(|(index, input)| enc(&InputRecord { index, input }))
+            .prop_map(|(index, input)| {
+                enc(&InputRecord {
+                    index,
+                    input: schema::logged_input(&input),
+                })
+            })
             .boxed(),
         Channel::Image => common::image().prop_map(|r| enc(&r)).boxed(),
         Channel::Command => (common::u64_any(), common::command())

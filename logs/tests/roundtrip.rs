@@ -17,7 +17,7 @@ use foramen_controller::output::{
 use foramen_controller::{Input, PhaseKind};
 use foramen_logs::chain::CHECKPOINT_EVERY;
 use foramen_logs::inspect::verify_chain;
-use foramen_logs::schema::{Channel, InputRecord, PixelFormat};
+use foramen_logs::schema::{Channel, InputRecord, PixelFormat, logged_input};
 use foramen_logs::writer::LIBRARY;
 use foramen_logs::{ProcedureLog, replay};
 use proptest::prelude::*;
@@ -37,9 +37,11 @@ fn check_roundtrip(steps: &[Step], bytes: &[u8], summary: &foramen_logs::LogSumm
     // Inputs: index, sequence, time and payload.
     prop_assert_eq!(log.inputs.len(), steps.len());
     for (k, (s, (m, rec))) in steps.iter().zip(&log.inputs).enumerate() {
+        // The record as the log keeps it (plan and registration boxed) encodes to the same
+        // bytes as the controller's inline input that the writer was given.
         let want = enc(&InputRecord {
             index: k as u64,
-            input: s.input.clone(),
+            input: logged_input(&s.input),
         });
         prop_assert_eq!(rec.index, k as u64);
         prop_assert_eq!(m.sequence, k as u32);

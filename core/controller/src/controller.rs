@@ -1,8 +1,10 @@
 //! The sans-IO procedure controller.
 
+use core::borrow::Borrow;
 use foramen_geometry::{
     Device, DeviceMarker, Direction, Flange, NeedleTip, PatientRef, Point, Pose, RobotBase, Tracker, Vector,
 };
+
 use heapless::{Deque, Vec};
 use nalgebra::{UnitQuaternion, Vector3, Vector6};
 use serde::Serialize;
@@ -188,7 +190,7 @@ pub enum EventKind {
 impl EventKind {
     /// The kind of `e`.
     #[must_use]
-    pub fn of(e: &Event) -> Self {
+    pub fn of<P, R>(e: &Event<P, R>) -> Self {
         match e {
             Event::LoadPlan(_) => EventKind::LoadPlan,
             Event::Tracker(_) => EventKind::Tracker,
@@ -637,6 +639,12 @@ impl Controller {
     /// Feeds one input event at time `now` (ns). Never panics; invalid input is rejected and
     /// recorded (H11).
     pub fn handle_event(&mut self, now: u64, event: &Event) {
+        self.dispatch(now, event);
+    }
+
+    /// [`Controller::handle_event`] for an event whose plan or registration result is held in
+    /// any container (e.g. boxed, as the procedure log keeps them).
+    fn dispatch<P: Borrow<Plan>, R: Borrow<RegistrationResult>>(&mut self, now: u64, event: &Event<P, R>) {
         if now < self.now {
             self.reject_input(InputFault::TimeBackwards);
             return;
@@ -651,20 +659,25 @@ impl Controller {
             }
         }
         match event {
-            Event::LoadPlan(plan) => self.on_load_plan(plan),
+            Event::LoadPlan(plan) => self.on_load_plan(plan.borrow()),
             Event::Tracker(s) => self.on_tracker(s),
             Event::Robot(s) => self.on_robot(s),
             Event::Injector(s) => self.on_injector(s),
             Event::Image(i) => self.on_image(i),
-            Event::Registration(r) => self.on_registration(r),
+            Event::Registration(r) => self.on_registration(r.borrow()),
             Event::Operator(o) => self.on_operator(*o),
         }
     }
 
-    /// Feeds one recorded input (an event or a timeout) at `now`.
-    pub fn handle(&mut self, now: u64, input: &crate::event::Input) {
+    /// Feeds one recorded input (an event or a timeout) at `now`. The plan or registration
+    /// result may be held in any container (see [`Event`]).
+    pub fn handle<P: Borrow<Plan>, R: Borrow<RegistrationResult>>(
+        &mut self,
+        now: u64,
+        input: &crate::event::Input<P, R>,
+    ) {
         match input {
-            crate::event::Input::Event(e) => self.handle_event(now, e),
+            crate::event::Input::Event(e) => self.dispatch(now, e),
             crate::event::Input::Timeout => self.handle_timeout(now),
         }
     }

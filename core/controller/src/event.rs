@@ -144,11 +144,17 @@ pub enum Operator {
 }
 
 /// Every input event of the controller.
+///
+/// `P` and `R` hold the two large events: the plan (about 5 KB inline) and a registration
+/// result (about 1 KB). The controller takes them inline (the defaults, [`Event`] as written
+/// everywhere); a host with a heap may keep them boxed, as the procedure log does
+/// (`Event<Box<Plan>, Box<RegistrationResult>>`), so that an event is a hundred-odd bytes to
+/// store and move. Both forms serialise to the same bytes (serde encodes a box as its content).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[allow(clippy::large_enum_variant)] // the plan arrives once; no queue holds events
-pub enum Event {
+pub enum Event<P = Plan, R = RegistrationResult> {
     /// Load and validate a plan (Idle only).
-    LoadPlan(Plan),
+    LoadPlan(P),
     /// An optical-tracker frame.
     Tracker(TrackerSample),
     /// A robot state report: also the control-cycle tick.
@@ -158,18 +164,44 @@ pub enum Event {
     /// An X-ray image arrived.
     Image(ImageArrived),
     /// A registration result.
-    Registration(RegistrationResult),
+    Registration(R),
     /// Operator input.
     Operator(Operator),
 }
 
 /// One controller input as a log records it: `handle_event(now, event)` or
-/// `handle_timeout(now)`.
+/// `handle_timeout(now)`. `P` and `R` as for [`Event`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[allow(clippy::large_enum_variant)] // the plan event is large; inputs are handled one at a time
-pub enum Input {
+pub enum Input<P = Plan, R = RegistrationResult> {
     /// [`crate::Controller::handle_event`].
-    Event(Event),
+    Event(Event<P, R>),
     /// [`crate::Controller::handle_timeout`].
     Timeout,
+}
+
+impl<P, R> Event<P, R> {
+    /// The same event with the plan or registration result passed through `plan` or
+    /// `registration` (e.g. to box or unbox it); every other event is cloned.
+    pub fn convert<P2, R2>(&self, plan: impl FnOnce(&P) -> P2, registration: impl FnOnce(&R) -> R2) -> Event<P2, R2> {
+        match self {
+            Event::LoadPlan(p) => Event::LoadPlan(plan(p)),
+            Event::Tracker(s) => Event::Tracker(s.clone()),
+            Event::Robot(s) => Event::Robot(s.clone()),
+            Event::Injector(s) => Event::Injector(s.clone()),
+            Event::Image(i) => Event::Image(i.clone()),
+            Event::Registration(r) => Event::Registration(registration(r)),
+            Event::Operator(o) => Event::Operator(*o),
+        }
+    }
+}
+
+impl<P, R> Input<P, R> {
+    /// The same input with its event converted as by [`Event::convert`].
+    pub fn convert<P2, R2>(&self, plan: impl FnOnce(&P) -> P2, registration: impl FnOnce(&R) -> R2) -> Input<P2, R2> {
+        match self {
+            Input::Event(e) => Input::Event(e.convert(plan, registration)),
+            Input::Timeout => Input::Timeout,
+        }
+    }
 }
