@@ -18,9 +18,7 @@ use crate::compare::encodes_to;
 use crate::inspect::ChainBreak;
 use crate::reader::{ReadError, scan};
 use crate::replay::{Divergence, ReplayReport};
-use crate::schema::{
-    self, ChainCheckpoint, Channel, CommandRecord, DigestRecord, InputRecord, PROFILE, TraceRecord,
-};
+use crate::schema::{self, ChainCheckpoint, Channel, CommandRecord, DigestRecord, InputRecord, PROFILE, TraceRecord};
 
 /// The verdict of one streaming pass.
 #[derive(Clone, Debug, PartialEq, Eq)]
