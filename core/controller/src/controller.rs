@@ -10,6 +10,7 @@ use nalgebra::{UnitQuaternion, Vector3, Vector6};
 use serde::Serialize;
 
 use crate::config::{ControllerConfig, MAX_CONFIGS, MAX_IMAGES, Plan};
+use crate::digest::WordHash;
 use crate::event::{
     Event, ImageArrived, ImageKind, InjectorState, Operator, RegistrationResult, RobotMode, RobotState, TrackerSample,
 };
@@ -138,21 +139,6 @@ pub struct Controller {
     guard_last: [Decision; Hazard::ALL.len() + 1],
     #[cfg(feature = "guard-switches")]
     disabled: u16,
-}
-
-/// A postcard flavor that hashes the serialised bytes (FNV-1a 64) instead of storing them.
-struct Fnv1a(u64);
-
-impl postcard::ser_flavors::Flavor for Fnv1a {
-    type Output = u64;
-    fn try_push(&mut self, data: u8) -> postcard::Result<()> {
-        self.0 ^= u64::from(data);
-        self.0 = self.0.wrapping_mul(0x0000_0100_0000_01b3);
-        Ok(())
-    }
-    fn finalize(self) -> postcard::Result<u64> {
-        Ok(self.0)
-    }
 }
 
 /// The setpoint never runs more than this ahead of the tip estimate along the line (mm).
@@ -377,7 +363,8 @@ impl Controller {
         &self.kin
     }
 
-    /// A 64-bit digest (FNV-1a over the postcard encoding) of every part of the state that
+    /// A 64-bit digest (a word-wise multiply–xorshift hash of the postcard encoding, defined in
+    /// `digest.rs`) of every part of the state that
     /// determines future behaviour: phase, clock, latest inputs, tip filter, acquisition
     /// records, permit, active geometry, timers, guard edges and request counters. The
     /// configuration and plan are constant after loading and are covered by the log's own
@@ -433,7 +420,7 @@ impl Controller {
             pending_traces: self.traces.len(),
             dropped: self.dropped,
         };
-        let hasher = postcard::serialize_with_flavor(&view, Fnv1a(0xcbf2_9ce4_8422_2325));
+        let hasher = postcard::serialize_with_flavor(&view, WordHash::new());
         hasher.unwrap_or(0)
     }
 

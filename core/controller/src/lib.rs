@@ -20,6 +20,7 @@
 
 pub mod config;
 mod controller;
+mod digest;
 pub mod event;
 pub mod kinematics;
 mod linalg;
