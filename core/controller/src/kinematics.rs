@@ -23,7 +23,7 @@ use foramen_geometry::nalgebra::{Isometry3, Matrix6, Quaternion, Translation3, U
 use foramen_geometry::{Flange, Frame, NeedleTip, Pose, RobotBase};
 use serde::{Deserialize, Serialize};
 
-use crate::linalg::{self, M6};
+use crate::linalg::{self, Lu, M6};
 
 /// Characteristic length (mm) used to balance the Jacobian's linear rows against its angular
 /// rows: linear velocities are divided by it, so a 1 m/s tip speed weighs the same as 1 rad/s.
@@ -317,10 +317,11 @@ fn dh_link(theta: f64, d: f64, a: f64, (sa, ca): (f64, f64)) -> Isometry3<f64> {
 /// singularity guard and the velocity solve of a control cycle.
 /// [`Kinematics::manipulability`] and [`Kinematics::dls_solve`] are this type's methods on a
 /// fresh value.
-#[derive(Copy, Clone, Debug)]
 pub struct BalancedJacobian {
     /// The scaled Jacobian, row-major.
     s: M6,
+    /// Its LU factors (none when the Jacobian is not finite).
+    lu: Option<Lu>,
     /// `|det s|`, or NaN when the Jacobian is not finite.
     w: f64,
 }
@@ -338,8 +339,9 @@ impl BalancedJacobian {
                 *x = if r < 3 { v / CHARACTERISTIC_LENGTH_MM } else { v };
             }
         }
-        let w = if finite { linalg::abs_det(s) } else { f64::NAN };
-        Self { s, w }
+        let lu = finite.then(|| Lu::new(s));
+        let w = lu.as_ref().map_or(f64::NAN, Lu::abs_det);
+        Self { s, lu, w }
     }
 
     /// Yoshikawa's manipulability of the balanced Jacobian (see
@@ -352,6 +354,7 @@ impl BalancedJacobian {
     /// The damped-least-squares joint rates for `twist` (see [`Kinematics::dls_solve`]).
     #[must_use]
     pub fn dls_solve(&self, twist: &Vector6<f64>, params: &DlsParams) -> Option<Vector6<f64>> {
+        let Some(lu) = &self.lu else { return None };
         if self.w.is_nan() || !twist.iter().all(|v| v.is_finite()) {
             return None;
         }
@@ -370,7 +373,14 @@ impl BalancedJacobian {
         for x in v.iter_mut().take(3) {
             *x /= CHARACTERISTIC_LENGTH_MM;
         }
-        let qd = linalg::dls(&self.s, &v, lambda_sq)?;
+        // Undamped, the solve is `s⁻¹ v` from the LU factors the manipulability came from
+        // (conditioned as `s`, where the normal equations would square its condition number);
+        // damped, Cholesky of `s sᵀ + λ² I`.
+        let qd = if lambda_sq == 0.0 {
+            lu.solve(&v)?
+        } else {
+            linalg::dls(&self.s, &v, lambda_sq)?
+        };
         qd.iter().all(|c| c.is_finite()).then(|| Vector6::from(qd))
     }
 }
@@ -471,8 +481,10 @@ impl Kinematics {
     ///
     /// `j` is the raw Jacobian of [`Kinematics::jacobian`]; `twist` is `[v (mm/s); ω (rad/s)]` in
     /// the base frame; the result is in rad/s. Away from singularities (`w ≥ w0`) this is the
-    /// exact inverse `J⁻¹ v`. Returns `None` when an input or the result is not finite, or when
-    /// the system cannot be factorised (singular with no damping).
+    /// exact inverse `J⁻¹ v`, and is computed as such (by LU with partial pivoting, the same
+    /// factorisation that gives `w`); below `w0`, by Cholesky of `J Jᵀ + λ² I`. Returns `None`
+    /// when an input or the result is not finite, or when the system cannot be factorised
+    /// (singular with no damping).
     #[must_use]
     pub fn dls_solve(j: &Matrix6<f64>, twist: &Vector6<f64>, params: &DlsParams) -> Option<Vector6<f64>> {
         BalancedJacobian::new(j).dls_solve(twist, params)

@@ -1,53 +1,109 @@
-//! Fixed-size 6×6 kernels of the control cycle: the determinant and the damped-least-squares
-//! solve of [`crate::kinematics::Kinematics`], on plain row-major arrays.
+//! Fixed-size 6×6 kernels of the control cycle, on plain row-major arrays: the LU factorisation
+//! behind the manipulability and the undamped velocity solve, and the damped-least-squares
+//! solve of [`crate::kinematics::Kinematics`].
 //!
-//! They perform exactly the floating-point operations, in exactly the order, of the nalgebra
-//! 0.35 routines they replace (`LU::new(..).determinant()`, `S·Sᵀ + λ²·I`, `Cholesky::new`,
-//! `Cholesky::solve`, `Sᵀ·y`), so every result is bit-identical to theirs; what they drop is the
-//! generic, dynamically-sized view machinery, which cost several times the arithmetic at this
-//! size. The unit tests compare both bit for bit. Rust never contracts `a * b + c` into a fused
-//! multiply-add, so the order written is the order executed on every target.
+//! The factorisation and the damped solve perform exactly the floating-point operations, in
+//! exactly the order, of the nalgebra 0.35 routines they replace (`LU::new(..).determinant()`,
+//! `S·Sᵀ + λ²·I`, `Cholesky::new`, `Cholesky::solve`, `Sᵀ·y`), so those results are
+//! bit-identical to theirs; what they drop is the generic, dynamically-sized view machinery,
+//! which cost several times the arithmetic at this size. The unit tests compare both bit for
+//! bit. Rust never contracts `a * b + c` into a fused multiply-add, so the order written is the
+//! order executed on every target.
 
 /// A 6×6 matrix, row-major: `m[row][column]`.
 pub(crate) type M6 = [[f64; 6]; 6];
 
-/// `|det a|` by Gaussian elimination with partial pivoting, as nalgebra's `LU::new` followed by
-/// `LU::determinant` (pivot: the first row of largest magnitude; a zero column is skipped; the
-/// multipliers are scaled by the reciprocal of the pivot; the determinant is the product of the
-/// diagonal from the first row down). The sign of the permutation is dropped.
-pub(crate) fn abs_det(mut a: M6) -> f64 {
-    for i in 0..6 {
-        let mut piv = i;
-        let mut max = libm::fabs(a[i][i]);
-        for (r, row) in a.iter().enumerate().skip(i + 1) {
-            let v = libm::fabs(row[i]);
-            if v > max {
-                max = v;
-                piv = r;
+/// An LU factorisation with partial pivoting of a 6×6 matrix, `P a = L U`, computed as
+/// nalgebra's `LU::new` does (pivot: the first row of largest magnitude; a zero column is
+/// skipped; the multipliers are scaled by the reciprocal of the pivot), so that
+/// [`Lu::abs_det`] is bit-identical to `LU::new(a).determinant().abs()`.
+pub(crate) struct Lu {
+    /// `U` on and above the diagonal, the multipliers of `L` (unit diagonal) below it.
+    lu: M6,
+    /// The row swapped with row `i` at step `i`.
+    piv: [usize; 6],
+    /// `1 / U[i][i]`, as used for the multipliers.
+    inv_diag: [f64; 6],
+    /// A column had no non-zero pivot (the matrix is singular).
+    singular: bool,
+}
+
+impl Lu {
+    pub(crate) fn new(mut a: M6) -> Self {
+        let mut piv = [0; 6];
+        let mut inv_diag = [0.0; 6];
+        let mut singular = false;
+        for i in 0..6 {
+            let mut p = i;
+            let mut max = libm::fabs(a[i][i]);
+            for (r, row) in a.iter().enumerate().skip(i + 1) {
+                let v = libm::fabs(row[i]);
+                if v > max {
+                    max = v;
+                    p = r;
+                }
+            }
+            piv[i] = p;
+            let diag = a[p][i];
+            if diag == 0.0 {
+                singular = true;
+                continue;
+            }
+            // Columns left of `i` hold multipliers that no later step reads: swapping whole
+            // rows is the same as nalgebra's separate swaps (and keeps `L` consistent).
+            a.swap(i, p);
+            let inv = 1.0 / diag;
+            inv_diag[i] = inv;
+            let pivot_row = a[i];
+            for row in a.iter_mut().skip(i + 1) {
+                let coeff = row[i] * inv;
+                row[i] = coeff;
+                for k in i + 1..6 {
+                    row[k] = -pivot_row[k] * coeff + row[k];
+                }
             }
         }
-        let diag = a[piv][i];
-        if diag == 0.0 {
-            continue;
+        Self {
+            lu: a,
+            piv,
+            inv_diag,
+            singular,
         }
-        // Columns left of `i` hold multipliers that no later step reads: swapping whole rows is
-        // the same as nalgebra's separate swaps.
-        a.swap(i, piv);
-        let inv_diag = 1.0 / diag;
-        let pivot_row = a[i];
-        for row in a.iter_mut().skip(i + 1) {
-            let coeff = row[i] * inv_diag;
-            row[i] = coeff;
+    }
+
+    /// `|det a|`: the product of `U`'s diagonal from the first row down, sign dropped.
+    pub(crate) fn abs_det(&self) -> f64 {
+        let mut det = 1.0;
+        for (i, row) in self.lu.iter().enumerate() {
+            det *= row[i];
+        }
+        libm::fabs(det)
+    }
+
+    /// `x` with `a x = b`; `None` when `a` is singular.
+    pub(crate) fn solve(&self, b: &[f64; 6]) -> Option<[f64; 6]> {
+        if self.singular {
+            return None;
+        }
+        let mut x = *b;
+        for i in 0..6 {
+            x.swap(i, self.piv[i]);
+        }
+        // L y = P b (unit diagonal), then U x = y.
+        for i in 0..6 {
+            for r in i + 1..6 {
+                x[r] -= self.lu[r][i] * x[i];
+            }
+        }
+        for i in (0..6).rev() {
+            let mut sum = x[i];
             for k in i + 1..6 {
-                row[k] = -pivot_row[k] * coeff + row[k];
+                sum -= self.lu[i][k] * x[k];
             }
+            x[i] = sum * self.inv_diag[i];
         }
+        Some(x)
     }
-    let mut det = 1.0;
-    for (i, row) in a.iter().enumerate() {
-        det *= row[i];
-    }
-    libm::fabs(det)
 }
 
 /// `θ̇ = Sᵀ (S Sᵀ + λ² I)⁻¹ v` by Cholesky, as nalgebra's
@@ -115,7 +171,7 @@ pub(crate) fn dls(s: &M6, v: &[f64; 6], lambda_sq: f64) -> Option<[f64; 6]> {
 
 #[cfg(test)]
 mod tests {
-    use super::{M6, abs_det, dls};
+    use super::{Lu, M6, dls};
     use nalgebra::{Matrix6, Vector6};
 
     /// A deterministic pseudo-random stream in [-1, 1).
@@ -178,9 +234,33 @@ mod tests {
     #[test]
     fn abs_det_is_bit_identical_to_nalgebra_lu() {
         for m in matrices() {
-            let ours = abs_det(rows(&m));
+            let ours = Lu::new(rows(&m)).abs_det();
             let theirs = libm::fabs(m.determinant());
             assert_eq!(ours.to_bits(), theirs.to_bits(), "{m}: {ours} vs {theirs}");
+        }
+    }
+
+    #[test]
+    fn lu_solves_accurately_and_refuses_singular_matrices() {
+        let mut rng = Lcg(5);
+        for (n, m) in matrices().enumerate() {
+            let b = Vector6::from_fn(|_, _| rng.next());
+            let lu = Lu::new(rows(&m));
+            let x = lu.solve(&[b[0], b[1], b[2], b[3], b[4], b[5]]);
+            match n % 8 {
+                // Repeated row, zero column: singular (the repeated row only to rounding, so
+                // either answer is allowed there).
+                1 => {}
+                2 => assert!(x.is_none(), "{m}"),
+                _ => {
+                    let x = Vector6::from(x.expect("regular"));
+                    let theirs = m.lu().solve(&b).expect("regular");
+                    let scale = theirs.norm().max(1.0);
+                    assert!((x - theirs).norm() <= 1e-9 * scale, "{m}: {x} vs {theirs}");
+                    let residual = m * x - b;
+                    assert!(residual.norm() <= 1e-9 * scale * m.norm().max(1.0), "{m}");
+                }
+            }
         }
     }
 
