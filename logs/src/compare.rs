@@ -49,9 +49,38 @@ pub fn encodes_to<T: Serialize + ?Sized>(value: &T, bytes: &[u8]) -> bool {
     postcard::serialize_with_flavor(value, Compare { rest: bytes }).unwrap_or(false)
 }
 
+/// True when `bytes` are the payload of the output record `{ input_index, value }`
+/// ([`crate::schema::CommandRecord`] or [`crate::schema::TraceRecord`]), without moving `value`
+/// into a record: postcard encodes a struct as the tuple of its fields.
+pub fn output_encodes_to<T: Serialize>(input_index: u64, value: &T, bytes: &[u8]) -> bool {
+    encodes_to(&(input_index, value), bytes)
+}
+
 #[cfg(test)]
 mod tests {
     use super::encodes_to;
+
+    #[test]
+    fn output_records_encode_as_their_fields() {
+        use foramen_controller::output::{Command, StopCause, Trace};
+
+        use crate::schema::{CommandRecord, TraceRecord, encode};
+        let command = Command::Stop {
+            cause: StopCause::Arrived,
+        };
+        let trace = Trace::Dropped { count: 3 };
+        let c = encode(&CommandRecord {
+            input_index: 300,
+            command: command.clone(),
+        });
+        let t = encode(&TraceRecord {
+            input_index: 7,
+            trace: trace.clone(),
+        });
+        assert!(super::output_encodes_to(300, &command, &c));
+        assert!(super::output_encodes_to(7, &trace, &t));
+        assert!(!super::output_encodes_to(301, &command, &c));
+    }
 
     #[test]
     fn agrees_with_encoding_then_comparing() {

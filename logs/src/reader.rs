@@ -117,7 +117,9 @@ pub fn scan(bytes: &[u8], lenient_end: bool, mut visit: impl FnMut(Record<'_>, u
     let mut reader = LinearReader::new_with_options(options);
     let mut fed = 0usize;
     let mut last_good = 0u64;
-    let mut last_channel = String::from("-");
+    // The channel of the last message seen, named in errors (formatted only then).
+    let mut last_channel: Option<u16> = None;
+    let channel_name = |c: Option<u16>| c.map_or_else(|| String::from("-"), |id| format!("channel {id}"));
     while let Some(event) = reader.next_event() {
         match event {
             Ok(LinearReadEvent::ReadRequest(n)) => {
@@ -131,7 +133,7 @@ pub fn scan(bytes: &[u8], lenient_end: bool, mut visit: impl FnMut(Record<'_>, u
                     };
                     let err = ReadError::Corrupt {
                         offset: fed as u64,
-                        channel: last_channel,
+                        channel: channel_name(last_channel),
                         detail: detail.into(),
                     };
                     return Err((err, last_good));
@@ -143,7 +145,7 @@ pub fn scan(bytes: &[u8], lenient_end: bool, mut visit: impl FnMut(Record<'_>, u
             Ok(LinearReadEvent::Record { data, opcode }) => match mcap::parse_record(opcode, data) {
                 Ok(record) => {
                     if let Record::Message { header, .. } = &record {
-                        last_channel = format!("channel {}", header.channel_id);
+                        last_channel = Some(header.channel_id);
                     }
                     visit(record, fed as u64);
                     last_good = fed as u64;
@@ -151,7 +153,7 @@ pub fn scan(bytes: &[u8], lenient_end: bool, mut visit: impl FnMut(Record<'_>, u
                 Err(e) => {
                     let err = ReadError::Corrupt {
                         offset: fed as u64,
-                        channel: last_channel,
+                        channel: channel_name(last_channel),
                         detail: e.to_string(),
                     };
                     return Err((err, last_good));
@@ -160,7 +162,7 @@ pub fn scan(bytes: &[u8], lenient_end: bool, mut visit: impl FnMut(Record<'_>, u
             Err(e) => {
                 let err = ReadError::Corrupt {
                     offset: fed as u64,
-                    channel: last_channel,
+                    channel: channel_name(last_channel),
                     detail: e.to_string(),
                 };
                 return Err((err, last_good));
@@ -170,7 +172,7 @@ pub fn scan(bytes: &[u8], lenient_end: bool, mut visit: impl FnMut(Record<'_>, u
     if !lenient_end && fed < bytes.len() {
         let err = ReadError::Corrupt {
             offset: fed as u64,
-            channel: last_channel,
+            channel: channel_name(last_channel),
             detail: format!("{} bytes follow the end magic", bytes.len() - fed),
         };
         return Err((err, fed as u64));

@@ -14,7 +14,7 @@ use foramen_controller::output::{Command, Trace};
 use mcap::records::Record;
 
 use crate::chain::HashChain;
-use crate::compare::encodes_to;
+use crate::compare::output_encodes_to;
 use crate::inspect::ChainBreak;
 use crate::reader::{ReadError, scan};
 use crate::replay::{Divergence, ReplayReport};
@@ -139,14 +139,14 @@ impl State {
                     let index = self.last_input.map_or(u64::MAX, |(i, _)| i);
                     match self.pending.front() {
                         Some(Produced::Command(cmd)) => {
-                            let got = CommandRecord {
-                                input_index: index,
-                                command: cmd.clone(),
-                            };
-                            if logged_index == index && encodes_to(&got, payload) {
+                            if logged_index == index && output_encodes_to(index, cmd, payload) {
                                 self.pending.pop_front();
                                 self.report.commands += 1;
                             } else {
+                                let got = CommandRecord {
+                                    input_index: index,
+                                    command: cmd.clone(),
+                                };
                                 self.diverge("command", self.report.commands, logged_debug(), format!("{got:?}"));
                             }
                         }
@@ -166,14 +166,14 @@ impl State {
                     let index = self.last_input.map_or(u64::MAX, |(i, _)| i);
                     match self.pending.front() {
                         Some(Produced::Trace(t)) => {
-                            let got = TraceRecord {
-                                input_index: index,
-                                trace: t.clone(),
-                            };
-                            if logged_index == index && encodes_to(&got, payload) {
+                            if logged_index == index && output_encodes_to(index, t, payload) {
                                 self.pending.pop_front();
                                 self.report.traces += 1;
                             } else {
+                                let got = TraceRecord {
+                                    input_index: index,
+                                    trace: t.clone(),
+                                };
                                 self.diverge("trace", self.report.traces, logged_debug(), format!("{got:?}"));
                             }
                         }
