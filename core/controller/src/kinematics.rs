@@ -268,8 +268,8 @@ impl Default for DlsParams {
 
 /// The kinematic model of the arm: its DH parameters and the functions evaluated on them.
 ///
-/// The half-angle sines and cosines of the constant link twists α are computed once at
-/// construction (they are a pure function of the DH parameters, so serialising only the DH
+/// The sines and cosines of the constant link twists α (and of their halves) are computed once
+/// at construction (they are a pure function of the DH parameters, so serialising only the DH
 /// parameters loses nothing).
 #[derive(Copy, Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(from = "DhParams", into = "DhParams")]
@@ -277,6 +277,8 @@ pub struct Kinematics {
     dh: DhParams,
     /// `(sin α/2, cos α/2)` per link.
     alpha_half: [(f64, f64); 6],
+    /// `(sin α, cos α)` per link.
+    alpha_sc: [(f64, f64); 6],
 }
 
 impl From<DhParams> for Kinematics {
@@ -390,10 +392,16 @@ impl Kinematics {
     #[must_use]
     pub fn new(dh: DhParams) -> Self {
         let mut alpha_half = [(0.0, 1.0); 6];
-        for (h, a) in alpha_half.iter_mut().zip(dh.alpha) {
-            *h = (libm::sin(0.5 * a), libm::cos(0.5 * a));
+        let mut alpha_sc = [(0.0, 1.0); 6];
+        for ((h, f), a) in alpha_half.iter_mut().zip(alpha_sc.iter_mut()).zip(dh.alpha) {
+            *h = libm::sincos(0.5 * a);
+            *f = libm::sincos(a);
         }
-        Self { dh, alpha_half }
+        Self {
+            dh,
+            alpha_half,
+            alpha_sc,
+        }
     }
 
     /// The nominal model of `model`.
@@ -431,7 +439,10 @@ impl Kinematics {
         for i in 0..6 {
             let link = dh_link(q[i] + dh.theta_offset[i], dh.d[i], dh.a[i], self.alpha_half[i]);
             let mut next = frames[i] * link;
-            next.rotation.renormalize();
+            // One Newton step back to unit norm (the drift of a product of unit quaternions is
+            // a few ulp, so this is exact to rounding, without a square root and a division on
+            // the chain from one link to the next).
+            next.rotation.renormalize_fast();
             frames[i + 1] = next;
         }
         frames
@@ -444,11 +455,41 @@ impl Kinematics {
     /// tool's angular velocity (rad/s per rad/s). Column `i` is `[z_i × (p_tip − p_i); z_i]`,
     /// with `z_i`, `p_i` the axis and origin of joint `i + 1` (frame `i` of
     /// [`Kinematics::forward_all`]).
+    ///
+    /// This runs every control cycle, so the DH chain is composed here with rotation matrices,
+    /// whose columns are the axes the Jacobian needs: with `x, y, z` the axes of frame `i` and
+    /// `u = cos θ x + sin θ y`, `v = cos θ y − sin θ x`, frame `i + 1` has axes
+    /// `u, cos α v + sin α z, cos α z − sin α v` and origin `p + a u + d z` (about half the
+    /// arithmetic of composing quaternion isometries, and no renormalisation). It agrees with
+    /// [`Kinematics::forward_all`] to rounding.
     #[must_use]
     pub fn jacobian(&self, q: &[f64; 6], tool: &Pose<Flange, NeedleTip>) -> Matrix6<f64> {
-        let frames = self.forward_all(q);
-        let tip = (frames[6] * tool.isometry()).translation.vector;
-        Self::jacobian_from_frames(&frames, &tip)
+        let dh = &self.dh;
+        let (mut x, mut y, mut z) = (Vector3::x(), Vector3::y(), Vector3::z());
+        let mut p = Vector3::zeros();
+        let mut axes = [Vector3::zeros(); 6];
+        let mut origins = [Vector3::zeros(); 6];
+        for i in 0..6 {
+            axes[i] = z;
+            origins[i] = p;
+            let (st, ct) = libm::sincos(q[i] + dh.theta_offset[i]);
+            let (sa, ca) = self.alpha_sc[i];
+            let u = x * ct + y * st;
+            let v = y * ct - x * st;
+            p += u * dh.a[i] + z * dh.d[i];
+            x = u;
+            y = v * ca + z * sa;
+            z = z * ca - v * sa;
+        }
+        let t = tool.isometry().translation.vector;
+        let tip = p + x * t.x + y * t.y + z * t.z;
+        let mut j = Matrix6::zeros();
+        for i in 0..6 {
+            let lin = axes[i].cross(&(tip - origins[i]));
+            j.fixed_view_mut::<3, 1>(0, i).copy_from(&lin);
+            j.fixed_view_mut::<3, 1>(3, i).copy_from(&axes[i]);
+        }
+        j
     }
 
     /// The geometric Jacobian of point `p` (base coordinates, mm) from precomputed DH frames.
@@ -660,6 +701,25 @@ mod tests {
                         "{model:?} q={q:?} col {i}: linear error {lin_err}"
                     );
                     assert!(ang_err <= 1e-5, "{model:?} q={q:?} col {i}: angular error {ang_err}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn jacobian_agrees_with_the_quaternion_frames() {
+        let tool = needle_tool();
+        for model in [RobotModel::Ur10, RobotModel::Ur10e] {
+            let mut dh = DhParams::nominal(model);
+            dh.theta_offset = [0.01, -0.02, 0.003, 0.0, -0.015, 0.02];
+            dh.alpha[1] = 0.004;
+            for k in [Kinematics::nominal(model), Kinematics::new(dh)] {
+                for q in &CONFIGS {
+                    let frames = k.forward_all(q);
+                    let tip = (frames[6] * tool.isometry()).translation.vector;
+                    let reference = Kinematics::jacobian_from_frames(&frames, &tip);
+                    let j = k.jacobian(q, &tool);
+                    assert!((j - reference).norm() <= 1e-12 * reference.norm(), "{model:?} q={q:?}");
                 }
             }
         }
