@@ -23,8 +23,8 @@
 //! A custom pass (printed to stdout) gives one line each for recording, replay end to end and
 //! replay alone, then breaks the replay time down: MCAP scan with CRCs only, payload decoding
 //! (plain postcard vs the canonical decode → re-encode → compare the reader does), and within
-//! `replay()`: controller steps, `state_digest()`, the postcard encoding of every output, and
-//! the rest (comparison, bookkeeping).
+//! `replay()`: controller steps, `state_digest()`, the comparison of every output with its
+//! logged payload, and the rest (bookkeeping).
 //!
 //! Target (issue): replay ≥ 2 M events/s on one core.
 //!
@@ -39,6 +39,7 @@ use criterion::{Criterion, SamplingMode, Throughput};
 use foramen_controller::config::ControllerConfig;
 use foramen_controller::output::{Command, Trace};
 use foramen_controller::{Controller, Input};
+use foramen_logs::compare::output_encodes_to;
 use foramen_logs::reader::{RawMessage, scan};
 use foramen_logs::schema::{self, CommandRecord, DigestRecord, InputRecord, TraceRecord};
 use foramen_logs::{Backpressure, FsyncPolicy, LogMeta, LogWriter, ProcedureLog, Recorder, RecorderOptions};
@@ -355,9 +356,10 @@ fn custom_pass(p: &Procedure, repeats: usize) {
 
     // Breakdown of from_bytes.
     println!(
-        "in-memory sizes: Input {} B, (RawMessage, InputRecord) {} B, (RawMessage, CommandRecord) {} B, \
+        "in-memory sizes: Input {} B (as logged, plan and registration boxed: {} B), (RawMessage, InputRecord) {} B, (RawMessage, CommandRecord) {} B, \
          (RawMessage, TraceRecord) {} B; ProcedureLog vectors of this log: {:.1} MB",
         size_of::<Input>(),
+        size_of::<schema::LoggedInput>(),
         size_of::<(RawMessage, InputRecord)>(),
         size_of::<(RawMessage, CommandRecord)>(),
         size_of::<(RawMessage, TraceRecord)>(),
@@ -505,10 +507,10 @@ fn custom_pass(p: &Procedure, repeats: usize) {
     let pct = |d: Duration| d.as_secs_f64() / split.total.as_secs_f64() * 100.0;
     let n_out = split.outputs;
     println!(
-        "replay() breakdown, instrumented pass ({:.1} ms, {:.0} ns/input; 5 Instant::now per input at {timer_ns:.0} ns each \
+        "replay() breakdown, instrumented pass ({:.1} ms, {:.0} ns/input; 4 Instant::now per input at {timer_ns:.0} ns each \
          are included): controller handle+drain {:.1} ms ({:.0} ns/input, {:.0}%); state_digest ×{} {:.1} ms ({:.0} ns/digest, \
-         {:.0}%); postcard encode of {n_out} outputs {:.1} ms ({:.0} ns/output, {:.0}%); payload compare {:.1} ms ({:.0}%); \
-         loop/bookkeeping/timers {:.1} ms ({:.0}%)",
+         {:.0}%); {n_out} outputs compared with their logged payloads (encoding into a comparing postcard flavor) {:.1} ms \
+         ({:.0} ns/output, {:.0}%); loop/bookkeeping/timers {:.1} ms ({:.0}%)",
         split.total.as_secs_f64() * 1e3,
         ns_per(split.total, n_in),
         split.step.as_secs_f64() * 1e3,
@@ -518,23 +520,25 @@ fn custom_pass(p: &Procedure, repeats: usize) {
         split.digest.as_secs_f64() * 1e3,
         ns_per(split.digest, split.digests),
         pct(split.digest),
-        split.encode.as_secs_f64() * 1e3,
-        ns_per(split.encode, n_out),
-        pct(split.encode),
         split.compare.as_secs_f64() * 1e3,
+        ns_per(split.compare, n_out),
         pct(split.compare),
         split.other().as_secs_f64() * 1e3,
         pct(split.other()),
     );
     // The same parts measured without timers around them.
     let steps = best(repeats, || step_all(&p.log));
-    let encode_all = best(repeats, || {
+    let compare_all = best(repeats, || {
         p.log
             .commands
             .iter()
-            .map(|(_, r)| schema::encode(r).len())
-            .sum::<usize>()
-            + p.log.traces.iter().map(|(_, r)| schema::encode(r).len()).sum::<usize>()
+            .filter(|(m, r)| output_encodes_to(r.input_index, &r.command, &m.payload))
+            .count()
+            + p.log
+                .traces
+                .iter()
+                .filter(|(m, r)| output_encodes_to(r.input_index, &r.trace, &m.payload))
+                .count()
     });
     let digest_hot = {
         let mut c = Controller::new(p.log.config.clone());
@@ -551,20 +555,19 @@ fn custom_pass(p: &Procedure, repeats: usize) {
     };
     println!(
         "  untimed: controller handle+drain of every input {:.1} ms ({:.0} ns/input => {:.2} M inputs/s with no logging \
-         work at all); state_digest of one mid-procedure state {digest_hot:.0} ns/call; encoding the {n_out} logged output \
-         records {:.1} ms ({:.0} ns/output)",
+         work at all); state_digest of one mid-procedure state {digest_hot:.0} ns/call; comparing the {n_out} decoded output \
+         records with their payloads in one sweep {:.1} ms ({:.0} ns/output)",
         steps.as_secs_f64() * 1e3,
         ns_per(steps, n_in),
         per_s(n_in, steps) * 1e-6,
-        encode_all.as_secs_f64() * 1e3,
-        ns_per(encode_all, n_out),
+        compare_all.as_secs_f64() * 1e3,
+        ns_per(compare_all, n_out),
     );
 }
 
 /// Where one replay pass spends its time.
 struct Split {
     step: Duration,
-    encode: Duration,
     compare: Duration,
     digest: Duration,
     total: Duration,
@@ -574,17 +577,16 @@ struct Split {
 
 impl Split {
     fn other(&self) -> Duration {
-        self.total
-            .saturating_sub(self.step + self.encode + self.compare + self.digest)
+        self.total.saturating_sub(self.step + self.compare + self.digest)
     }
 }
 
-/// `replay()` re-done with timers around its parts (same work: step, drain, encode every
-/// output as its log record, compare with the logged payload, state digest and compare).
+/// `replay()` re-done with timers around its parts (same work: step, drain, compare every
+/// output with its logged payload by encoding it into the comparing flavor, state digest and
+/// compare).
 fn instrumented_replay(log: &ProcedureLog) -> Split {
     let mut s = Split {
         step: Duration::ZERO,
-        encode: Duration::ZERO,
         compare: Duration::ZERO,
         digest: Duration::ZERO,
         total: Duration::ZERO,
@@ -596,7 +598,6 @@ fn instrumented_replay(log: &ProcedureLog) -> Split {
     let (mut ci, mut ti, mut di) = (0usize, 0usize, 0usize);
     let mut commands = Vec::new();
     let mut traces = Vec::new();
-    let mut encoded: Vec<Vec<u8>> = Vec::new();
     for (msg, rec) in &log.inputs {
         let idx = rec.index;
         let t0 = Instant::now();
@@ -608,32 +609,25 @@ fn instrumented_replay(log: &ProcedureLog) -> Split {
             traces.push(t);
         }
         let t1 = Instant::now();
-        encoded.clear();
         for command in commands.drain(..) {
-            encoded.push(schema::encode(&CommandRecord {
-                input_index: idx,
-                command,
-            }));
+            let logged = log.commands.get(ci).map(|(m, _)| m.payload.as_slice());
+            assert!(
+                logged.is_some_and(|b| output_encodes_to(idx, &command, b)),
+                "the bench log replays exactly"
+            );
+            ci += 1;
+            s.outputs += 1;
         }
-        let n_commands = encoded.len();
         for trace in traces.drain(..) {
-            encoded.push(schema::encode(&TraceRecord {
-                input_index: idx,
-                trace,
-            }));
+            let logged = log.traces.get(ti).map(|(m, _)| m.payload.as_slice());
+            assert!(
+                logged.is_some_and(|b| output_encodes_to(idx, &trace, b)),
+                "the bench log replays exactly"
+            );
+            ti += 1;
+            s.outputs += 1;
         }
         let t2 = Instant::now();
-        for (k, e) in encoded.iter().enumerate() {
-            let logged = if k < n_commands {
-                ci += 1;
-                log.commands.get(ci - 1).map(|(m, _)| &m.payload)
-            } else {
-                ti += 1;
-                log.traces.get(ti - 1).map(|(m, _)| &m.payload)
-            };
-            assert_eq!(logged, Some(e), "the bench log replays exactly");
-        }
-        let t3 = Instant::now();
         if let Some(d) = log.digests.get(di)
             && d.input_index == idx
         {
@@ -641,12 +635,10 @@ fn instrumented_replay(log: &ProcedureLog) -> Split {
             di += 1;
             s.digests += 1;
         }
-        let t4 = Instant::now();
+        let t3 = Instant::now();
         s.step += t1 - t0;
-        s.encode += t2 - t1;
-        s.compare += t3 - t2;
-        s.digest += t4 - t3;
-        s.outputs += encoded.len() as u64;
+        s.compare += t2 - t1;
+        s.digest += t3 - t2;
     }
     s.total = start.elapsed();
     s

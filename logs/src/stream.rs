@@ -7,7 +7,7 @@
 //! outputs is kept, so a 30-minute procedure replays in the memory of a
 //! short one. [`crate::replay()`] does the same on an already decoded [`crate::ProcedureLog`].
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::VecDeque;
 
 use foramen_controller::Controller;
 use foramen_controller::output::{Command, Trace};
@@ -38,7 +38,8 @@ enum Produced {
 }
 
 struct State {
-    channels: BTreeMap<u16, Channel>,
+    /// The channel of each declared id, indexed by id (a lookup per message).
+    channels: Vec<Option<Channel>>,
     controller: Option<Controller>,
     chain: HashChain,
     proven: u64,
@@ -127,6 +128,26 @@ impl State {
                 let _: schema::ImageRecord = schema::decode_canonical(payload).map_err(bad)?;
             }
             Channel::Command | Channel::Trace => {
+                // The expected case first: the next output of the replay encodes to exactly these
+                // bytes, which also proves them a valid, canonical record (so they need no
+                // decoding). Anything else is decoded, checked and reported below.
+                if replaying {
+                    let index = self.last_input.map_or(u64::MAX, |(i, _)| i);
+                    let matched = match (c, self.pending.front()) {
+                        (Channel::Command, Some(Produced::Command(cmd))) => output_encodes_to(index, cmd, payload),
+                        (Channel::Trace, Some(Produced::Trace(t))) => output_encodes_to(index, t, payload),
+                        _ => false,
+                    };
+                    if matched {
+                        self.pending.pop_front();
+                        if c == Channel::Command {
+                            self.report.commands += 1;
+                        } else {
+                            self.report.traces += 1;
+                        }
+                        return Ok(());
+                    }
+                }
                 let logged_index;
                 let logged_debug;
                 if c == Channel::Command {
@@ -230,7 +251,7 @@ impl State {
 /// payloads are errors; a replay difference or a chain break is part of the verdict.
 pub fn replay_stream(bytes: &[u8]) -> Result<StreamVerdict, ReadError> {
     let mut st = State {
-        channels: BTreeMap::new(),
+        channels: Vec::new(),
         controller: None,
         chain: HashChain::new(),
         proven: 0,
@@ -264,19 +285,25 @@ pub fn replay_stream(bytes: &[u8]) -> Result<StreamVerdict, ReadError> {
             ),
             Record::Channel(ch) => match Channel::from_topic(&ch.topic) {
                 Some(c) => {
-                    st.channels.insert(ch.id, c);
+                    let id = usize::from(ch.id);
+                    if st.channels.len() <= id {
+                        st.channels.resize(id + 1, None);
+                    }
+                    st.channels[id] = Some(c);
                     Ok(())
                 }
                 None => Err(ReadError::Incompatible(format!("unknown channel {:?}", ch.topic))),
             },
-            Record::Message { header, data } => match st.channels.get(&header.channel_id).copied() {
-                Some(c) => st.message(c, header.channel_id, header.sequence, header.log_time, &data, offset),
-                None => Err(ReadError::Corrupt {
-                    offset,
-                    channel: format!("channel {}", header.channel_id),
-                    detail: "message on an undeclared channel".into(),
-                }),
-            },
+            Record::Message { header, data } => {
+                match st.channels.get(usize::from(header.channel_id)).copied().flatten() {
+                    Some(c) => st.message(c, header.channel_id, header.sequence, header.log_time, &data, offset),
+                    None => Err(ReadError::Corrupt {
+                        offset,
+                        channel: format!("channel {}", header.channel_id),
+                        detail: "message on an undeclared channel".into(),
+                    }),
+                }
+            }
             Record::Metadata(md) if md.name == "foramen.chain" => {
                 st.head = Some((
                     md.metadata.get("head").cloned().unwrap_or_default(),
