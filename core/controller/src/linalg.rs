@@ -8,7 +8,7 @@
 //! bit-identical to theirs; what they drop is the generic, dynamically-sized view machinery,
 //! which cost several times the arithmetic at this size. The unit tests compare both bit for
 //! bit. Rust never contracts `a * b + c` into a fused multiply-add, so the order written is the
-//! order executed on every target.
+//! order executed on every target (and `x += p` is nalgebra's `p + x`: IEEE addition commutes).
 
 /// A 6×6 matrix, row-major: `m[row][column]`.
 pub(crate) type M6 = [[f64; 6]; 6];
@@ -59,7 +59,7 @@ impl Lu {
                 let coeff = row[i] * inv;
                 row[i] = coeff;
                 for k in i + 1..6 {
-                    row[k] = -pivot_row[k] * coeff + row[k];
+                    row[k] += -pivot_row[k] * coeff;
                 }
             }
         }
@@ -118,7 +118,7 @@ pub(crate) fn dls(s: &M6, v: &[f64; 6], lambda_sq: f64) -> Option<[f64; 6]> {
         for c in 0..=r {
             let mut acc = s[r][0] * s[c][0];
             for k in 1..6 {
-                acc = s[r][k] * s[c][k] + acc;
+                acc += s[r][k] * s[c][k];
             }
             m[r][c] = acc + if r == c { lambda_sq } else { 0.0 };
         }
@@ -128,7 +128,7 @@ pub(crate) fn dls(s: &M6, v: &[f64; 6], lambda_sq: f64) -> Option<[f64; 6]> {
         for k in 0..j {
             let factor = -m[j][k];
             for row in m.iter_mut().skip(j) {
-                row[j] = factor * row[k] + row[j];
+                row[j] += factor * row[k];
             }
         }
         let diag = m[j][j];
@@ -147,7 +147,7 @@ pub(crate) fn dls(s: &M6, v: &[f64; 6], lambda_sq: f64) -> Option<[f64; 6]> {
         let coeff = y[i] / m[i][i];
         y[i] = coeff;
         for r in i + 1..6 {
-            y[r] = -coeff * m[r][i] + y[r];
+            y[r] += -coeff * m[r][i];
         }
     }
     for i in (0..6).rev() {
@@ -162,7 +162,7 @@ pub(crate) fn dls(s: &M6, v: &[f64; 6], lambda_sq: f64) -> Option<[f64; 6]> {
     for (c, out) in qd.iter_mut().enumerate() {
         let mut acc = s[0][c] * y[0];
         for k in 1..6 {
-            acc = s[k][c] * y[k] + acc;
+            acc += s[k][c] * y[k];
         }
         *out = acc;
     }
