@@ -3,7 +3,7 @@
 
 use foramen_controller::Controller;
 
-use crate::compare::encodes_to;
+use crate::compare::output_encodes_to;
 use crate::reader::ProcedureLog;
 use crate::schema::{CommandRecord, TraceRecord};
 
@@ -78,17 +78,17 @@ pub fn replay(log: &ProcedureLog) -> ReplayReport {
         };
         // Commands of this input.
         while let Some(cmd) = c.poll_command() {
-            let got = CommandRecord {
-                input_index: idx,
-                command: cmd,
-            };
             match log.commands.get(ci) {
-                Some((m, _)) if encodes_to(&got, &m.payload) => {
+                Some((m, _)) if output_encodes_to(idx, &cmd, &m.payload) => {
                     ci += 1;
                     report.commands += 1;
                 }
                 other => {
                     let expected = other.map_or("<none>".into(), |(_, e)| format!("{e:?}"));
+                    let got = CommandRecord {
+                        input_index: idx,
+                        command: cmd,
+                    };
                     report.divergence = Some(diverge("command", ci, expected, format!("{got:?}")));
                     return report;
                 }
@@ -101,17 +101,17 @@ pub fn replay(log: &ProcedureLog) -> ReplayReport {
             return report;
         }
         while let Some(t) = c.poll_trace() {
-            let got = TraceRecord {
-                input_index: idx,
-                trace: t,
-            };
             match log.traces.get(ti) {
-                Some((m, _)) if encodes_to(&got, &m.payload) => {
+                Some((m, _)) if output_encodes_to(idx, &t, &m.payload) => {
                     ti += 1;
                     report.traces += 1;
                 }
                 other => {
                     let expected = other.map_or("<none>".into(), |(_, e)| format!("{e:?}"));
+                    let got = TraceRecord {
+                        input_index: idx,
+                        trace: t,
+                    };
                     report.divergence = Some(diverge("trace", ti, expected, format!("{got:?}")));
                     return report;
                 }
