@@ -14,11 +14,13 @@ use foramen_controller::output::{Command, Trace};
 use mcap::records::Record;
 
 use crate::chain::HashChain;
-use crate::compare::output_encodes_to;
+use crate::compare::{encodes_to, output_encodes_to};
 use crate::inspect::ChainBreak;
 use crate::reader::{ReadError, scan};
 use crate::replay::{Divergence, ReplayReport};
-use crate::schema::{self, ChainCheckpoint, Channel, CommandRecord, DigestRecord, InputRecord, PROFILE, TraceRecord};
+use crate::schema::{
+    self, ChainCheckpoint, Channel, CommandRecord, DecodeError, DigestRecord, InputRecord, PROFILE, TraceRecord,
+};
 
 /// The verdict of one streaming pass.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -106,7 +108,18 @@ impl State {
                 self.controller = Some(Controller::new(config));
             }
             Channel::Input => {
-                let rec: InputRecord = schema::decode_canonical(payload).map_err(bad)?;
+                // Decoded in place here rather than through `decode_canonical`: an input is
+                // moved once instead of through three nested results.
+                let rec: InputRecord = match postcard::from_bytes(payload) {
+                    Ok(rec) => rec,
+                    Err(e) => return Err(bad(DecodeError::Postcard(e))),
+                };
+                if !encodes_to(&rec, payload) {
+                    return Err(bad(DecodeError::NotCanonical {
+                        original: payload.len(),
+                        reencoded: schema::encode(&rec).len(),
+                    }));
+                }
                 if !replaying {
                     return Ok(());
                 }
