@@ -319,6 +319,7 @@ fn dh_link(theta: f64, d: f64, a: f64, (sa, ca): (f64, f64)) -> Isometry3<f64> {
 /// singularity guard and the velocity solve of a control cycle.
 /// [`Kinematics::manipulability`] and [`Kinematics::dls_solve`] are this type's methods on a
 /// fresh value.
+#[derive(Clone, Debug)]
 pub struct BalancedJacobian {
     /// The scaled Jacobian, row-major.
     s: M6,

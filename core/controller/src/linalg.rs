@@ -17,6 +17,7 @@ pub(crate) type M6 = [[f64; 6]; 6];
 /// nalgebra's `LU::new` does (pivot: the first row of largest magnitude; a zero column is
 /// skipped; the multipliers are scaled by the reciprocal of the pivot), so that
 /// [`Lu::abs_det`] is bit-identical to `LU::new(a).determinant().abs()`.
+#[derive(Clone, Debug)]
 pub(crate) struct Lu {
     /// `U` on and above the diagonal, the multipliers of `L` (unit diagonal) below it.
     lu: M6,
