@@ -2,10 +2,10 @@
 //! input in logged order, and compare every output with the log, byte for byte.
 
 use foramen_controller::Controller;
-use serde::Serialize;
 
+use crate::compare::output_encodes_to;
 use crate::reader::ProcedureLog;
-use crate::schema::{self, CommandRecord, TraceRecord};
+use crate::schema::{CommandRecord, TraceRecord};
 
 /// Where a replay first differed from the log.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -49,10 +49,6 @@ impl ReplayReport {
     }
 }
 
-fn bytes<T: Serialize>(v: &T) -> Vec<u8> {
-    schema::encode(v)
-}
-
 /// Replays a log. Never panics; a divergence is reported, not raised.
 #[must_use]
 pub fn replay(log: &ProcedureLog) -> ReplayReport {
@@ -82,18 +78,17 @@ pub fn replay(log: &ProcedureLog) -> ReplayReport {
         };
         // Commands of this input.
         while let Some(cmd) = c.poll_command() {
-            let got = CommandRecord {
-                input_index: idx,
-                command: cmd,
-            };
             match log.commands.get(ci) {
-                Some((m, exp)) if m.payload == bytes(&got) => {
-                    let _ = exp;
+                Some((m, _)) if output_encodes_to(idx, &cmd, &m.payload) => {
                     ci += 1;
                     report.commands += 1;
                 }
                 other => {
                     let expected = other.map_or("<none>".into(), |(_, e)| format!("{e:?}"));
+                    let got = CommandRecord {
+                        input_index: idx,
+                        command: cmd,
+                    };
                     report.divergence = Some(diverge("command", ci, expected, format!("{got:?}")));
                     return report;
                 }
@@ -106,17 +101,17 @@ pub fn replay(log: &ProcedureLog) -> ReplayReport {
             return report;
         }
         while let Some(t) = c.poll_trace() {
-            let got = TraceRecord {
-                input_index: idx,
-                trace: t,
-            };
             match log.traces.get(ti) {
-                Some((m, _)) if m.payload == bytes(&got) => {
+                Some((m, _)) if output_encodes_to(idx, &t, &m.payload) => {
                     ti += 1;
                     report.traces += 1;
                 }
                 other => {
                     let expected = other.map_or("<none>".into(), |(_, e)| format!("{e:?}"));
+                    let got = TraceRecord {
+                        input_index: idx,
+                        trace: t,
+                    };
                     report.divergence = Some(diverge("trace", ti, expected, format!("{got:?}")));
                     return report;
                 }

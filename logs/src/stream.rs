@@ -4,17 +4,17 @@
 //! recomputes the hash chain (checkpoints and head), rebuilds the controller from the logged
 //! configuration and replays every input as it is read, comparing each logged output with the
 //! replayed one byte for byte. Nothing but the controller, a queue of the current input's
-//! outputs and one encode buffer is kept, so a 30-minute procedure replays in the memory of a
+//! outputs is kept, so a 30-minute procedure replays in the memory of a
 //! short one. [`crate::replay()`] does the same on an already decoded [`crate::ProcedureLog`].
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::VecDeque;
 
 use foramen_controller::Controller;
 use foramen_controller::output::{Command, Trace};
 use mcap::records::Record;
-use serde::Serialize;
 
 use crate::chain::HashChain;
+use crate::compare::{encodes_to, output_encodes_to};
 use crate::inspect::ChainBreak;
 use crate::reader::{ReadError, scan};
 use crate::replay::{Divergence, ReplayReport};
@@ -40,7 +40,8 @@ enum Produced {
 }
 
 struct State {
-    channels: BTreeMap<u16, Channel>,
+    /// The channel of each declared id, indexed by id (a lookup per message).
+    channels: Vec<Option<Channel>>,
     controller: Option<Controller>,
     chain: HashChain,
     proven: u64,
@@ -50,40 +51,8 @@ struct State {
     last_input: Option<(u64, u64)>,
     last_digest_ok: Option<u64>,
     report: ReplayReport,
-    buf: Vec<u8>,
     messages: u64,
     checkpoints: u64,
-}
-
-/// Decodes `bytes`, requiring the canonical encoding (re-encoded into `buf`, no allocation once
-/// `buf` has grown).
-fn decode<T: Serialize + for<'de> serde::Deserialize<'de>>(bytes: &[u8], buf: &mut Vec<u8>) -> Result<T, DecodeError> {
-    let value: T = postcard::from_bytes(bytes)?;
-    buf.clear();
-    let again = postcard::to_extend(&value, std::mem::take(buf)).map_err(DecodeError::Postcard)?;
-    let same = again.as_slice() == bytes;
-    let reencoded = again.len();
-    *buf = again;
-    if !same {
-        return Err(DecodeError::NotCanonical {
-            original: bytes.len(),
-            reencoded,
-        });
-    }
-    Ok(value)
-}
-
-/// True when `value` encodes to exactly `bytes`.
-fn encodes_to<T: Serialize>(value: &T, bytes: &[u8], buf: &mut Vec<u8>) -> bool {
-    buf.clear();
-    match postcard::to_extend(value, std::mem::take(buf)) {
-        Ok(v) => {
-            let same = v.as_slice() == bytes;
-            *buf = v;
-            same
-        }
-        Err(_) => false,
-    }
 }
 
 impl State {
@@ -135,11 +104,22 @@ impl State {
         let replaying = self.report.divergence.is_none();
         match c {
             Channel::Config => {
-                let config = decode(payload, &mut self.buf).map_err(bad)?;
+                let config = schema::decode_canonical(payload).map_err(bad)?;
                 self.controller = Some(Controller::new(config));
             }
             Channel::Input => {
-                let rec: InputRecord = decode(payload, &mut self.buf).map_err(bad)?;
+                // Decoded in place here rather than through `decode_canonical`: an input is
+                // moved once instead of through three nested results.
+                let rec: InputRecord = match postcard::from_bytes(payload) {
+                    Ok(rec) => rec,
+                    Err(e) => return Err(bad(DecodeError::Postcard(e))),
+                };
+                if !encodes_to(&rec, payload) {
+                    return Err(bad(DecodeError::NotCanonical {
+                        original: payload.len(),
+                        reencoded: schema::encode(&rec).len(),
+                    }));
+                }
                 if !replaying {
                     return Ok(());
                 }
@@ -158,13 +138,33 @@ impl State {
                 self.report.inputs += 1;
             }
             Channel::Image => {
-                let _: schema::ImageRecord = decode(payload, &mut self.buf).map_err(bad)?;
+                let _: schema::ImageRecord = schema::decode_canonical(payload).map_err(bad)?;
             }
             Channel::Command | Channel::Trace => {
+                // The expected case first: the next output of the replay encodes to exactly these
+                // bytes, which also proves them a valid, canonical record (so they need no
+                // decoding). Anything else is decoded, checked and reported below.
+                if replaying {
+                    let index = self.last_input.map_or(u64::MAX, |(i, _)| i);
+                    let matched = match (c, self.pending.front()) {
+                        (Channel::Command, Some(Produced::Command(cmd))) => output_encodes_to(index, cmd, payload),
+                        (Channel::Trace, Some(Produced::Trace(t))) => output_encodes_to(index, t, payload),
+                        _ => false,
+                    };
+                    if matched {
+                        self.pending.pop_front();
+                        if c == Channel::Command {
+                            self.report.commands += 1;
+                        } else {
+                            self.report.traces += 1;
+                        }
+                        return Ok(());
+                    }
+                }
                 let logged_index;
                 let logged_debug;
                 if c == Channel::Command {
-                    let r: CommandRecord = decode(payload, &mut self.buf).map_err(bad)?;
+                    let r: CommandRecord = schema::decode_canonical(payload).map_err(bad)?;
                     logged_index = r.input_index;
                     logged_debug = move || format!("{r:?}");
                     if !replaying {
@@ -173,14 +173,14 @@ impl State {
                     let index = self.last_input.map_or(u64::MAX, |(i, _)| i);
                     match self.pending.front() {
                         Some(Produced::Command(cmd)) => {
-                            let got = CommandRecord {
-                                input_index: index,
-                                command: cmd.clone(),
-                            };
-                            if logged_index == index && encodes_to(&got, payload, &mut self.buf) {
+                            if logged_index == index && output_encodes_to(index, cmd, payload) {
                                 self.pending.pop_front();
                                 self.report.commands += 1;
                             } else {
+                                let got = CommandRecord {
+                                    input_index: index,
+                                    command: cmd.clone(),
+                                };
                                 self.diverge("command", self.report.commands, logged_debug(), format!("{got:?}"));
                             }
                         }
@@ -191,7 +191,7 @@ impl State {
                         None => self.diverge("command", self.report.commands, logged_debug(), "<none>".into()),
                     }
                 } else {
-                    let r: TraceRecord = decode(payload, &mut self.buf).map_err(bad)?;
+                    let r: TraceRecord = schema::decode_canonical(payload).map_err(bad)?;
                     logged_index = r.input_index;
                     let logged_debug = move || format!("{r:?}");
                     if !replaying {
@@ -200,14 +200,14 @@ impl State {
                     let index = self.last_input.map_or(u64::MAX, |(i, _)| i);
                     match self.pending.front() {
                         Some(Produced::Trace(t)) => {
-                            let got = TraceRecord {
-                                input_index: index,
-                                trace: t.clone(),
-                            };
-                            if logged_index == index && encodes_to(&got, payload, &mut self.buf) {
+                            if logged_index == index && output_encodes_to(index, t, payload) {
                                 self.pending.pop_front();
                                 self.report.traces += 1;
                             } else {
+                                let got = TraceRecord {
+                                    input_index: index,
+                                    trace: t.clone(),
+                                };
                                 self.diverge("trace", self.report.traces, logged_debug(), format!("{got:?}"));
                             }
                         }
@@ -220,7 +220,7 @@ impl State {
                 }
             }
             Channel::Digest => {
-                let d: DigestRecord = decode(payload, &mut self.buf).map_err(bad)?;
+                let d: DigestRecord = schema::decode_canonical(payload).map_err(bad)?;
                 if !replaying {
                     return Ok(());
                 }
@@ -240,7 +240,7 @@ impl State {
                 }
             }
             Channel::Chain => {
-                let cp: ChainCheckpoint = decode(payload, &mut self.buf).map_err(bad)?;
+                let cp: ChainCheckpoint = schema::decode_canonical(payload).map_err(bad)?;
                 self.checkpoints += 1;
                 if self.chain_break.is_none() {
                     if cp.count == self.chain.count() && cp.head == self.chain.head() {
@@ -264,7 +264,7 @@ impl State {
 /// payloads are errors; a replay difference or a chain break is part of the verdict.
 pub fn replay_stream(bytes: &[u8]) -> Result<StreamVerdict, ReadError> {
     let mut st = State {
-        channels: BTreeMap::new(),
+        channels: Vec::new(),
         controller: None,
         chain: HashChain::new(),
         proven: 0,
@@ -280,7 +280,6 @@ pub fn replay_stream(bytes: &[u8]) -> Result<StreamVerdict, ReadError> {
             digests: 0,
             divergence: None,
         },
-        buf: Vec::with_capacity(8192),
         messages: 0,
         checkpoints: 0,
     };
@@ -299,19 +298,25 @@ pub fn replay_stream(bytes: &[u8]) -> Result<StreamVerdict, ReadError> {
             ),
             Record::Channel(ch) => match Channel::from_topic(&ch.topic) {
                 Some(c) => {
-                    st.channels.insert(ch.id, c);
+                    let id = usize::from(ch.id);
+                    if st.channels.len() <= id {
+                        st.channels.resize(id + 1, None);
+                    }
+                    st.channels[id] = Some(c);
                     Ok(())
                 }
                 None => Err(ReadError::Incompatible(format!("unknown channel {:?}", ch.topic))),
             },
-            Record::Message { header, data } => match st.channels.get(&header.channel_id).copied() {
-                Some(c) => st.message(c, header.channel_id, header.sequence, header.log_time, &data, offset),
-                None => Err(ReadError::Corrupt {
-                    offset,
-                    channel: format!("channel {}", header.channel_id),
-                    detail: "message on an undeclared channel".into(),
-                }),
-            },
+            Record::Message { header, data } => {
+                match st.channels.get(usize::from(header.channel_id)).copied().flatten() {
+                    Some(c) => st.message(c, header.channel_id, header.sequence, header.log_time, &data, offset),
+                    None => Err(ReadError::Corrupt {
+                        offset,
+                        channel: format!("channel {}", header.channel_id),
+                        detail: "message on an undeclared channel".into(),
+                    }),
+                }
+            }
             Record::Metadata(md) if md.name == "foramen.chain" => {
                 st.head = Some((
                     md.metadata.get("head").cloned().unwrap_or_default(),

@@ -1,17 +1,20 @@
 //! The sans-IO procedure controller.
 
+use core::borrow::Borrow;
 use foramen_geometry::{
     Device, DeviceMarker, Direction, Flange, NeedleTip, PatientRef, Point, Pose, RobotBase, Tracker, Vector,
 };
+
 use heapless::{Deque, Vec};
 use nalgebra::{UnitQuaternion, Vector3, Vector6};
 use serde::Serialize;
 
 use crate::config::{ControllerConfig, MAX_CONFIGS, MAX_IMAGES, Plan};
+use crate::digest::WordHash;
 use crate::event::{
     Event, ImageArrived, ImageKind, InjectorState, Operator, RegistrationResult, RobotMode, RobotState, TrackerSample,
 };
-use crate::kinematics::{JointLimits, Kinematics};
+use crate::kinematics::{BalancedJacobian, JointLimits, Kinematics};
 use crate::output::{
     Cause, Command, Decision, GuardRecord, Hazard, InputFault, PlanCheck, Quantity, RegistrationCheck, StopCause,
     TipSetpoint, Trace,
@@ -138,21 +141,6 @@ pub struct Controller {
     disabled: u16,
 }
 
-/// A postcard flavor that hashes the serialised bytes (FNV-1a 64) instead of storing them.
-struct Fnv1a(u64);
-
-impl postcard::ser_flavors::Flavor for Fnv1a {
-    type Output = u64;
-    fn try_push(&mut self, data: u8) -> postcard::Result<()> {
-        self.0 ^= u64::from(data);
-        self.0 = self.0.wrapping_mul(0x0000_0100_0000_01b3);
-        Ok(())
-    }
-    fn finalize(self) -> postcard::Result<u64> {
-        Ok(self.0)
-    }
-}
-
 /// The setpoint never runs more than this ahead of the tip estimate along the line (mm).
 const SETPOINT_LEAD_MM: f64 = 1.0;
 
@@ -188,7 +176,7 @@ pub enum EventKind {
 impl EventKind {
     /// The kind of `e`.
     #[must_use]
-    pub fn of(e: &Event) -> Self {
+    pub fn of<P, R>(e: &Event<P, R>) -> Self {
         match e {
             Event::LoadPlan(_) => EventKind::LoadPlan,
             Event::Tracker(_) => EventKind::Tracker,
@@ -375,7 +363,8 @@ impl Controller {
         &self.kin
     }
 
-    /// A 64-bit digest (FNV-1a over the postcard encoding) of every part of the state that
+    /// A 64-bit digest (a word-wise multiply–xorshift hash of the postcard encoding, defined in
+    /// `digest.rs`) of every part of the state that
     /// determines future behaviour: phase, clock, latest inputs, tip filter, acquisition
     /// records, permit, active geometry, timers, guard edges and request counters. The
     /// configuration and plan are constant after loading and are covered by the log's own
@@ -431,7 +420,7 @@ impl Controller {
             pending_traces: self.traces.len(),
             dropped: self.dropped,
         };
-        let hasher = postcard::serialize_with_flavor(&view, Fnv1a(0xcbf2_9ce4_8422_2325));
+        let hasher = postcard::serialize_with_flavor(&view, WordHash::new());
         hasher.unwrap_or(0)
     }
 
@@ -637,6 +626,12 @@ impl Controller {
     /// Feeds one input event at time `now` (ns). Never panics; invalid input is rejected and
     /// recorded (H11).
     pub fn handle_event(&mut self, now: u64, event: &Event) {
+        self.dispatch(now, event);
+    }
+
+    /// [`Controller::handle_event`] for an event whose plan or registration result is held in
+    /// any container (e.g. boxed, as the procedure log keeps them).
+    fn dispatch<P: Borrow<Plan>, R: Borrow<RegistrationResult>>(&mut self, now: u64, event: &Event<P, R>) {
         if now < self.now {
             self.reject_input(InputFault::TimeBackwards);
             return;
@@ -651,20 +646,25 @@ impl Controller {
             }
         }
         match event {
-            Event::LoadPlan(plan) => self.on_load_plan(plan),
+            Event::LoadPlan(plan) => self.on_load_plan(plan.borrow()),
             Event::Tracker(s) => self.on_tracker(s),
             Event::Robot(s) => self.on_robot(s),
             Event::Injector(s) => self.on_injector(s),
             Event::Image(i) => self.on_image(i),
-            Event::Registration(r) => self.on_registration(r),
+            Event::Registration(r) => self.on_registration(r.borrow()),
             Event::Operator(o) => self.on_operator(*o),
         }
     }
 
-    /// Feeds one recorded input (an event or a timeout) at `now`.
-    pub fn handle(&mut self, now: u64, input: &crate::event::Input) {
+    /// Feeds one recorded input (an event or a timeout) at `now`. The plan or registration
+    /// result may be held in any container (see [`Event`]).
+    pub fn handle<P: Borrow<Plan>, R: Borrow<RegistrationResult>>(
+        &mut self,
+        now: u64,
+        input: &crate::event::Input<P, R>,
+    ) {
         match input {
-            crate::event::Input::Event(e) => self.handle_event(now, e),
+            crate::event::Input::Event(e) => self.dispatch(now, e),
             crate::event::Input::Timeout => self.handle_timeout(now),
         }
     }
@@ -2063,13 +2063,14 @@ impl Controller {
         let twist = Vector6::new(v_rb.v.x, v_rb.v.y, v_rb.v.z, w_rb.x, w_rb.y, w_rb.z);
         let chain = self.chain?;
         let j = self.kin.jacobian(&s.q, &chain.flange_from_tip);
-        let manip = Kinematics::manipulability(&j);
+        let balanced = BalancedJacobian::new(&j);
+        let manip = balanced.manipulability();
         let manip_min = self.config.guards.manipulability_min;
         if manip < manip_min && self.enabled(Hazard::H10Joint) {
             self.hold(Hazard::H10Joint, Quantity::Manipulability, 0, manip, manip_min);
             return None;
         }
-        let Some(qd) = Kinematics::dls_solve(&j, &twist, &self.config.motion.dls) else {
+        let Some(qd) = balanced.dls_solve(&twist, &self.config.motion.dls) else {
             self.hold(Hazard::H10Joint, Quantity::Manipulability, 1, manip, manip_min);
             return None;
         };

@@ -23,6 +23,8 @@ use foramen_geometry::nalgebra::{Isometry3, Matrix6, Quaternion, Translation3, U
 use foramen_geometry::{Flange, Frame, NeedleTip, Pose, RobotBase};
 use serde::{Deserialize, Serialize};
 
+use crate::linalg::{self, Lu, M6};
+
 /// Characteristic length (mm) used to balance the Jacobian's linear rows against its angular
 /// rows: linear velocities are divided by it, so a 1 m/s tip speed weighs the same as 1 rad/s.
 /// One metre is the order of magnitude of the UR10's reach (1300 mm), which keeps the scaled
@@ -266,8 +268,8 @@ impl Default for DlsParams {
 
 /// The kinematic model of the arm: its DH parameters and the functions evaluated on them.
 ///
-/// The half-angle sines and cosines of the constant link twists α are computed once at
-/// construction (they are a pure function of the DH parameters, so serialising only the DH
+/// The sines and cosines of the constant link twists α (and of their halves) are computed once
+/// at construction (they are a pure function of the DH parameters, so serialising only the DH
 /// parameters loses nothing).
 #[derive(Copy, Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(from = "DhParams", into = "DhParams")]
@@ -275,6 +277,8 @@ pub struct Kinematics {
     dh: DhParams,
     /// `(sin α/2, cos α/2)` per link.
     alpha_half: [(f64, f64); 6],
+    /// `(sin α, cos α)` per link.
+    alpha_sc: [(f64, f64); 6],
 }
 
 impl From<DhParams> for Kinematics {
@@ -301,7 +305,8 @@ pub fn pose_error<F: Frame>(target: &Pose<RobotBase, F>, current: &Pose<RobotBas
 
 /// The transform of one standard DH link, `Rz(θ) · Tz(d) · Tx(a) · Rx(α)`.
 fn dh_link(theta: f64, d: f64, a: f64, (sa, ca): (f64, f64)) -> Isometry3<f64> {
-    let (sh, ch) = (libm::sin(0.5 * theta), libm::cos(0.5 * theta));
+    // `sincos` is bit-identical to separate `sin` and `cos` calls, with one argument reduction.
+    let (sh, ch) = libm::sincos(0.5 * theta);
     // Double-angle identities: two transcendental calls per link instead of four.
     let (st, ct) = (2.0 * sh * ch, (ch - sh) * (ch + sh));
     // Rz(θ)·Rx(α) as a quaternion: (cos θ/2, 0, 0, sin θ/2) ⊗ (cos α/2, sin α/2, 0, 0).
@@ -309,15 +314,78 @@ fn dh_link(theta: f64, d: f64, a: f64, (sa, ca): (f64, f64)) -> Isometry3<f64> {
     Isometry3::from_parts(Translation3::new(a * ct, a * st, d), rotation)
 }
 
-/// The Jacobian with its linear rows divided by [`CHARACTERISTIC_LENGTH_MM`].
-fn scaled(j: &Matrix6<f64>) -> Matrix6<f64> {
-    let mut s = *j;
-    for r in 0..3 {
-        for c in 0..6 {
-            s[(r, c)] /= CHARACTERISTIC_LENGTH_MM;
+/// The dimensionally balanced Jacobian of one posture (linear rows divided by
+/// [`CHARACTERISTIC_LENGTH_MM`]) with its manipulability, computed once and shared by the
+/// singularity guard and the velocity solve of a control cycle.
+/// [`Kinematics::manipulability`] and [`Kinematics::dls_solve`] are this type's methods on a
+/// fresh value.
+#[derive(Clone, Debug)]
+pub struct BalancedJacobian {
+    /// The scaled Jacobian, row-major.
+    s: M6,
+    /// Its LU factors (none when the Jacobian is not finite).
+    lu: Option<Lu>,
+    /// `|det s|`, or NaN when the Jacobian is not finite.
+    w: f64,
+}
+
+impl BalancedJacobian {
+    /// Balances the raw Jacobian `j` of [`Kinematics::jacobian`] and takes its determinant.
+    #[must_use]
+    pub fn new(j: &Matrix6<f64>) -> Self {
+        let mut s = [[0.0; 6]; 6];
+        let mut finite = true;
+        for (r, row) in s.iter_mut().enumerate() {
+            for (c, x) in row.iter_mut().enumerate() {
+                let v = j[(r, c)];
+                finite &= v.is_finite();
+                *x = if r < 3 { v / CHARACTERISTIC_LENGTH_MM } else { v };
+            }
         }
+        let lu = finite.then(|| Lu::new(s));
+        let w = lu.as_ref().map_or(f64::NAN, Lu::abs_det);
+        Self { s, lu, w }
     }
-    s
+
+    /// Yoshikawa's manipulability of the balanced Jacobian (see
+    /// [`Kinematics::manipulability`]); NaN when the Jacobian is not finite.
+    #[must_use]
+    pub fn manipulability(&self) -> f64 {
+        self.w
+    }
+
+    /// The damped-least-squares joint rates for `twist` (see [`Kinematics::dls_solve`]).
+    #[must_use]
+    pub fn dls_solve(&self, twist: &Vector6<f64>, params: &DlsParams) -> Option<Vector6<f64>> {
+        let Some(lu) = &self.lu else { return None };
+        if self.w.is_nan() || !twist.iter().all(|v| v.is_finite()) {
+            return None;
+        }
+        let w = self.w;
+        let w0 = params.manipulability_threshold;
+        let lambda_sq = if w >= w0 {
+            0.0
+        } else {
+            let r = w / w0;
+            params.lambda_max * params.lambda_max * (1.0 - r * r)
+        };
+        if !lambda_sq.is_finite() {
+            return None;
+        }
+        let mut v = [twist[0], twist[1], twist[2], twist[3], twist[4], twist[5]];
+        for x in v.iter_mut().take(3) {
+            *x /= CHARACTERISTIC_LENGTH_MM;
+        }
+        // Undamped, the solve is `s⁻¹ v` from the LU factors the manipulability came from
+        // (conditioned as `s`, where the normal equations would square its condition number);
+        // damped, Cholesky of `s sᵀ + λ² I`.
+        let qd = if lambda_sq == 0.0 {
+            lu.solve(&v)?
+        } else {
+            linalg::dls(&self.s, &v, lambda_sq)?
+        };
+        qd.iter().all(|c| c.is_finite()).then(|| Vector6::from(qd))
+    }
 }
 
 impl Kinematics {
@@ -325,10 +393,16 @@ impl Kinematics {
     #[must_use]
     pub fn new(dh: DhParams) -> Self {
         let mut alpha_half = [(0.0, 1.0); 6];
-        for (h, a) in alpha_half.iter_mut().zip(dh.alpha) {
-            *h = (libm::sin(0.5 * a), libm::cos(0.5 * a));
+        let mut alpha_sc = [(0.0, 1.0); 6];
+        for ((h, f), a) in alpha_half.iter_mut().zip(alpha_sc.iter_mut()).zip(dh.alpha) {
+            *h = libm::sincos(0.5 * a);
+            *f = libm::sincos(a);
         }
-        Self { dh, alpha_half }
+        Self {
+            dh,
+            alpha_half,
+            alpha_sc,
+        }
     }
 
     /// The nominal model of `model`.
@@ -366,7 +440,10 @@ impl Kinematics {
         for i in 0..6 {
             let link = dh_link(q[i] + dh.theta_offset[i], dh.d[i], dh.a[i], self.alpha_half[i]);
             let mut next = frames[i] * link;
-            next.rotation.renormalize();
+            // One Newton step back to unit norm (the drift of a product of unit quaternions is
+            // a few ulp, so this is exact to rounding, without a square root and a division on
+            // the chain from one link to the next).
+            next.rotation.renormalize_fast();
             frames[i + 1] = next;
         }
         frames
@@ -379,11 +456,41 @@ impl Kinematics {
     /// tool's angular velocity (rad/s per rad/s). Column `i` is `[z_i × (p_tip − p_i); z_i]`,
     /// with `z_i`, `p_i` the axis and origin of joint `i + 1` (frame `i` of
     /// [`Kinematics::forward_all`]).
+    ///
+    /// This runs every control cycle, so the DH chain is composed here with rotation matrices,
+    /// whose columns are the axes the Jacobian needs: with `x, y, z` the axes of frame `i` and
+    /// `u = cos θ x + sin θ y`, `v = cos θ y − sin θ x`, frame `i + 1` has axes
+    /// `u, cos α v + sin α z, cos α z − sin α v` and origin `p + a u + d z` (about half the
+    /// arithmetic of composing quaternion isometries, and no renormalisation). It agrees with
+    /// [`Kinematics::forward_all`] to rounding.
     #[must_use]
     pub fn jacobian(&self, q: &[f64; 6], tool: &Pose<Flange, NeedleTip>) -> Matrix6<f64> {
-        let frames = self.forward_all(q);
-        let tip = (frames[6] * tool.isometry()).translation.vector;
-        Self::jacobian_from_frames(&frames, &tip)
+        let dh = &self.dh;
+        let (mut x, mut y, mut z) = (Vector3::x(), Vector3::y(), Vector3::z());
+        let mut p = Vector3::zeros();
+        let mut axes = [Vector3::zeros(); 6];
+        let mut origins = [Vector3::zeros(); 6];
+        for i in 0..6 {
+            axes[i] = z;
+            origins[i] = p;
+            let (st, ct) = libm::sincos(q[i] + dh.theta_offset[i]);
+            let (sa, ca) = self.alpha_sc[i];
+            let u = x * ct + y * st;
+            let v = y * ct - x * st;
+            p += u * dh.a[i] + z * dh.d[i];
+            x = u;
+            y = v * ca + z * sa;
+            z = z * ca - v * sa;
+        }
+        let t = tool.isometry().translation.vector;
+        let tip = p + x * t.x + y * t.y + z * t.z;
+        let mut j = Matrix6::zeros();
+        for i in 0..6 {
+            let lin = axes[i].cross(&(tip - origins[i]));
+            j.fixed_view_mut::<3, 1>(0, i).copy_from(&lin);
+            j.fixed_view_mut::<3, 1>(3, i).copy_from(&axes[i]);
+        }
+        j
     }
 
     /// The geometric Jacobian of point `p` (base coordinates, mm) from precomputed DH frames.
@@ -407,10 +514,7 @@ impl Kinematics {
     /// tool offset. A non-finite Jacobian gives NaN.
     #[must_use]
     pub fn manipulability(j: &Matrix6<f64>) -> f64 {
-        if !j.iter().all(|v| v.is_finite()) {
-            return f64::NAN;
-        }
-        libm::fabs(scaled(j).determinant())
+        BalancedJacobian::new(j).manipulability()
     }
 
     /// Damped-least-squares joint rates for a desired tool twist: `θ̇ = Jᵀ (J Jᵀ + λ² I)⁻¹ v`,
@@ -419,33 +523,13 @@ impl Kinematics {
     ///
     /// `j` is the raw Jacobian of [`Kinematics::jacobian`]; `twist` is `[v (mm/s); ω (rad/s)]` in
     /// the base frame; the result is in rad/s. Away from singularities (`w ≥ w0`) this is the
-    /// exact inverse `J⁻¹ v`. Returns `None` when an input or the result is not finite, or when
-    /// the system cannot be factorised (singular with no damping).
+    /// exact inverse `J⁻¹ v`, and is computed as such (by LU with partial pivoting, the same
+    /// factorisation that gives `w`); below `w0`, by Cholesky of `J Jᵀ + λ² I`. Returns `None`
+    /// when an input or the result is not finite, or when the system cannot be factorised
+    /// (singular with no damping).
     #[must_use]
     pub fn dls_solve(j: &Matrix6<f64>, twist: &Vector6<f64>, params: &DlsParams) -> Option<Vector6<f64>> {
-        if !j.iter().chain(twist.iter()).all(|v| v.is_finite()) {
-            return None;
-        }
-        let s = scaled(j);
-        let w = libm::fabs(s.determinant());
-        let w0 = params.manipulability_threshold;
-        let lambda_sq = if w >= w0 {
-            0.0
-        } else {
-            let r = w / w0;
-            params.lambda_max * params.lambda_max * (1.0 - r * r)
-        };
-        if !lambda_sq.is_finite() {
-            return None;
-        }
-        let mut v = *twist;
-        for r in 0..3 {
-            v[r] /= CHARACTERISTIC_LENGTH_MM;
-        }
-        let a = s * s.transpose() + Matrix6::identity() * lambda_sq;
-        let y = a.cholesky()?.solve(&v);
-        let qd = s.transpose() * y;
-        qd.iter().all(|c| c.is_finite()).then_some(qd)
+        BalancedJacobian::new(j).dls_solve(twist, params)
     }
 
     /// Inverse kinematics by iterated damped least squares from `seed`.
@@ -618,6 +702,25 @@ mod tests {
                         "{model:?} q={q:?} col {i}: linear error {lin_err}"
                     );
                     assert!(ang_err <= 1e-5, "{model:?} q={q:?} col {i}: angular error {ang_err}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn jacobian_agrees_with_the_quaternion_frames() {
+        let tool = needle_tool();
+        for model in [RobotModel::Ur10, RobotModel::Ur10e] {
+            let mut dh = DhParams::nominal(model);
+            dh.theta_offset = [0.01, -0.02, 0.003, 0.0, -0.015, 0.02];
+            dh.alpha[1] = 0.004;
+            for k in [Kinematics::nominal(model), Kinematics::new(dh)] {
+                for q in &CONFIGS {
+                    let frames = k.forward_all(q);
+                    let tip = (frames[6] * tool.isometry()).translation.vector;
+                    let reference = Kinematics::jacobian_from_frames(&frames, &tip);
+                    let j = k.jacobian(q, &tool);
+                    assert!((j - reference).norm() <= 1e-12 * reference.norm(), "{model:?} q={q:?}");
                 }
             }
         }

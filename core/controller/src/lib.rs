@@ -20,8 +20,10 @@
 
 pub mod config;
 mod controller;
+mod digest;
 pub mod event;
 pub mod kinematics;
+mod linalg;
 pub mod output;
 pub mod permit;
 pub mod phase;
