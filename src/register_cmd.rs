@@ -182,7 +182,10 @@ fn raw<A: foramen_geometry::Frame, B: foramen_geometry::Frame>(p: &Pose<A, B>) -
     [t.x, t.y, t.z, q.w, q.i, q.j, q.k]
 }
 
-fn pose<A: foramen_geometry::Frame, B: foramen_geometry::Frame>(a: &[f64; 7], what: &str) -> Result<Pose<A, B>, String> {
+fn pose<A: foramen_geometry::Frame, B: foramen_geometry::Frame>(
+    a: &[f64; 7],
+    what: &str,
+) -> Result<Pose<A, B>, String> {
     RawPose::<A, B>::new([a[0], a[1], a[2]], [a[3], a[4], a[5], a[6]])
         .validate()
         .map_err(|e| format!("{what}: {e}"))
@@ -218,7 +221,11 @@ fn load(path: &Path) -> Result<Loaded, String> {
     let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
     let spec: ProblemSpec = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
     if spec.version != 1 {
-        return Err(format!("{}: version {} (this build reads 1)", path.display(), spec.version));
+        return Err(format!(
+            "{}: version {} (this build reads 1)",
+            path.display(),
+            spec.version
+        ));
     }
     let base = path.parent().unwrap_or(Path::new(".")).to_path_buf();
     let mut images = Vec::new();
@@ -282,7 +289,11 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
                 nifti: Some(n),
                 sidecar: Some(s),
             }) => DeviceModel::read(l.base.join(n), l.base.join(s)).map_err(|e| e.to_string())?,
-            Some(DeviceSpec { nifti: None, sidecar: None }) | None => DeviceDesign::default()
+            Some(DeviceSpec {
+                nifti: None,
+                sidecar: None,
+            })
+            | None => DeviceDesign::default()
                 .build(&RasterSettings::default())
                 .map_err(|e| format!("device model: {e}"))?,
             Some(_) => return Err("device: give both nifti and sidecar, or neither".into()),
@@ -323,7 +334,11 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
             v.sort_by_key(|(c, _)| *c);
             if rel.is_empty() {
                 for (c, _) in &v {
-                    rel.push(*configs.get(*c).ok_or_else(|| format!("configuration {c} has no entry in configs"))?);
+                    rel.push(
+                        *configs
+                            .get(*c)
+                            .ok_or_else(|| format!("configuration {c} has no entry in configs"))?,
+                    );
                 }
             }
             per_view.push(v.into_iter().map(|(_, p)| p.clone()).collect::<Vec<_>>());
@@ -331,9 +346,19 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
         let prepared = PreparedVolume::new(&model.volume);
         let t = Instant::now();
         if per_view.len() == 1 {
-            let r = workflows::device(&per_view[0], &prepared, &model.rotation_centre, inits[0], &rel, &sched, seed)
-                .map_err(|e| format!("device registration: {e}"))?;
-            result.runs.push(metrics("joint_device", &r.run, t.elapsed().as_secs_f64()));
+            let r = workflows::device(
+                &per_view[0],
+                &prepared,
+                &model.rotation_centre,
+                inits[0],
+                &rel,
+                &sched,
+                seed,
+            )
+            .map_err(|e| format!("device registration: {e}"))?;
+            result
+                .runs
+                .push(metrics("joint_device", &r.run, t.elapsed().as_secs_f64()));
             device_pose = Some(r.pose);
         } else {
             let r = workflows::multi_view_device(
@@ -348,7 +373,11 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
             )
             .map_err(|e| format!("multi-view device registration: {e}"))?;
             for (k, run) in r.runs.iter().enumerate() {
-                let name = if k + 1 == r.runs.len() { "multi_view_device".to_string() } else { format!("joint_device_view{k}") };
+                let name = if k + 1 == r.runs.len() {
+                    "multi_view_device".to_string()
+                } else {
+                    format!("joint_device_view{k}")
+                };
                 result.runs.push(metrics(&name, run, t.elapsed().as_secs_f64()));
             }
             views = r.views;
@@ -360,7 +389,9 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
     result.views = views.iter().map(raw).collect();
 
     // Spine.
-    let spine_idx: Vec<usize> = (0..spec.images.len()).filter(|&i| spec.images[i].kind == ImageKind::Spine).collect();
+    let spine_idx: Vec<usize> = (0..spec.images.len())
+        .filter(|&i| spec.images[i].kind == ImageKind::Spine)
+        .collect();
     let mut anatomy_keep = None;
     let mut vert_poses = Vec::new();
     if !spine_idx.is_empty() {
@@ -373,7 +404,10 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
             let k = spec.images[i].view;
             let mut p = prep(i)?;
             p.view_from_ref = *views.get(k).ok_or_else(|| {
-                format!("spine image {i} is in view {k}, but only {} views are known (device images recover them)", views.len())
+                format!(
+                    "spine image {i} is in view {k}, but only {} views are known (device images recover them)",
+                    views.len()
+                )
             })?;
             if k == 0 {
                 by_view.insert(0, p);
@@ -384,16 +418,39 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
         let verts = anatomy.objects();
         let t = Instant::now();
         let context = &anatomy.prepared_background;
-        let rigid = workflows::rigid_spine(&by_view[..1], &verts, Some(context), init, &schedule, seed.wrapping_add(1))
-            .map_err(|e| format!("rigid spine registration: {e}"))?;
-        result.runs.push(metrics("rigid_spine", &rigid.run, t.elapsed().as_secs_f64()));
+        let rigid = workflows::rigid_spine(
+            &by_view[..1],
+            &verts,
+            Some(context),
+            init,
+            &schedule,
+            seed.wrapping_add(1),
+        )
+        .map_err(|e| format!("rigid spine registration: {e}"))?;
+        result
+            .runs
+            .push(metrics("rigid_spine", &rigid.run, t.elapsed().as_secs_f64()));
         result.rigid_spine = Some(raw(&rigid.pose));
         let t = Instant::now();
         let est = vec![rigid.pose; verts.len()];
-        let vbv = workflows::vertebra_by_vertebra(&by_view, &verts, Some((context, rigid.pose)), &est, &vertebra, seed.wrapping_add(2))
-            .map_err(|e| format!("vertebra-by-vertebra registration: {e}"))?;
-        result.runs.push(metrics("vertebra_by_vertebra", &vbv.run, t.elapsed().as_secs_f64()));
-        result.vertebrae = anatomy.vertebrae.iter().zip(&vbv.pose).map(|(v, p)| (v.name.clone(), raw(p))).collect();
+        let vbv = workflows::vertebra_by_vertebra(
+            &by_view,
+            &verts,
+            Some((context, rigid.pose)),
+            &est,
+            &vertebra,
+            seed.wrapping_add(2),
+        )
+        .map_err(|e| format!("vertebra-by-vertebra registration: {e}"))?;
+        result
+            .runs
+            .push(metrics("vertebra_by_vertebra", &vbv.run, t.elapsed().as_secs_f64()));
+        result.vertebrae = anatomy
+            .vertebrae
+            .iter()
+            .zip(&vbv.pose)
+            .map(|(v, p)| (v.name.clone(), raw(p)))
+            .collect();
         vert_poses = vbv.pose;
         anatomy_keep = Some(anatomy);
     }
@@ -401,7 +458,11 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
     let out = args.out.clone().unwrap_or_else(|| l.base.join("result.json"));
     let text = serde_json::to_string_pretty(&result).map_err(|e| e.to_string())?;
     std::fs::write(&out, text).map_err(|e| format!("{}: {e}", out.display()))?;
-    println!("registration: {:.1} s; result written to {}", result.seconds, out.display());
+    println!(
+        "registration: {:.1} s; result written to {}",
+        result.seconds,
+        out.display()
+    );
     for r in &result.runs {
         let last = r.levels.last();
         println!(
@@ -451,7 +512,11 @@ fn write_overlay(
     let mut sorted: Vec<f32> = img.pixels.iter().copied().filter(|v| v.is_finite()).collect();
     sorted.sort_by(f32::total_cmp);
     let lo = sorted.get(sorted.len() / 100).copied().unwrap_or(0.0);
-    let hi = sorted.get(sorted.len() * 99 / 100).copied().unwrap_or(1.0).max(lo + 1e-6);
+    let hi = sorted
+        .get(sorted.len() * 99 / 100)
+        .copied()
+        .unwrap_or(1.0)
+        .max(lo + 1e-6);
     let mut rgb: Vec<u8> = img
         .pixels
         .iter()
@@ -463,7 +528,12 @@ fn write_overlay(
     for (o, colour) in objects {
         let drr = render(g, std::slice::from_ref(o), &DrrSettings { step_mm: 0.5 });
         let (gx, gy) = smoothed_gradients(&drr, 5);
-        let mags: Vec<f32> = gx.pixels.iter().zip(&gy.pixels).map(|(a, b)| (a * a + b * b).sqrt()).collect();
+        let mags: Vec<f32> = gx
+            .pixels
+            .iter()
+            .zip(&gy.pixels)
+            .map(|(a, b)| (a * a + b * b).sqrt())
+            .collect();
         let max = mags.iter().copied().fold(0.0f32, f32::max);
         if max <= 0.0 {
             continue;
@@ -479,6 +549,7 @@ fn write_overlay(
     enc.set_color(png::ColorType::Rgb);
     enc.set_depth(png::BitDepth::Eight);
     let mut wr = enc.write_header().map_err(|e| format!("{}: {e}", path.display()))?;
-    wr.write_image_data(&rgb).map_err(|e| format!("{}: {e}", path.display()))?;
+    wr.write_image_data(&rgb)
+        .map_err(|e| format!("{}: {e}", path.display()))?;
     Ok(())
 }

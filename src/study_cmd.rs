@@ -71,7 +71,13 @@ fn raw<A: foramen_geometry::Frame, B: foramen_geometry::Frame>(p: &foramen_geome
 }
 
 /// Writes one trial as a `foramen register` problem with its truth.
-fn export(dir: &Path, anatomy: &Anatomy, model: &PreparedVolume<Device>, config: &StudyConfig, args: &StudyArgs) -> Result<(), StudyError> {
+fn export(
+    dir: &Path,
+    anatomy: &Anatomy,
+    model: &PreparedVolume<Device>,
+    config: &StudyConfig,
+    args: &StudyArgs,
+) -> Result<(), StudyError> {
     use foramen_imaging::xray_io::{PixelMeaning, XrayImage, XrayMetadata, write_xray};
     std::fs::create_dir_all(dir).map_err(io(dir))?;
     let setup = foramen_study::trial::sample(anatomy, config, args.seed, args.export_trial);
@@ -82,8 +88,15 @@ fn export(dir: &Path, anatomy: &Anatomy, model: &PreparedVolume<Device>, config:
         let path = dir.join(&name);
         let mut meta = XrayMetadata::new(PixelMeaning::LineIntegral);
         meta.description = Some(format!("foramen study seed {} trial {}", args.seed, args.export_trial));
-        write_xray(&path, &XrayImage { image: img.clone(), geometry: g, metadata: meta })
-            .map_err(|e| StudyError::Settings(e.to_string()))?;
+        write_xray(
+            &path,
+            &XrayImage {
+                image: img.clone(),
+                geometry: g,
+                metadata: meta,
+            },
+        )
+        .map_err(|e| StudyError::Settings(e.to_string()))?;
         specs.push(serde_json::json!({"file": name, "kind": kind, "view": view, "config": cfg}));
         Ok(())
     };
@@ -146,7 +159,9 @@ fn histogram(rows: &[&Row], tmax: f64, rmax: f64) -> Image {
     const PX: usize = 5;
     let mut counts = [[0u32; BINS]; BINS];
     for r in rows {
-        let bx = ((r.trans_mm / tmax) * BINS as f64).floor().clamp(0.0, (BINS - 1) as f64) as usize;
+        let bx = ((r.trans_mm / tmax) * BINS as f64)
+            .floor()
+            .clamp(0.0, (BINS - 1) as f64) as usize;
         let by = ((r.rot_deg / rmax) * BINS as f64).floor().clamp(0.0, (BINS - 1) as f64) as usize;
         counts[by][bx] += 1;
     }
@@ -176,8 +191,15 @@ fn write_outputs(rows: &[Row], out: &Path, csv_name: &str) -> Result<Vec<Summary
     for s in &summaries {
         let of: Vec<&Row> = rows.iter().filter(|r| r.workflow == s.workflow).collect();
         let path = out.join(format!("hist_{}.png", s.workflow));
-        write_png(&path, &histogram(&of, 4.0, 4.0), PngScale { offset: 0.0, scale: 1.0 / 65535.0 })
-            .map_err(|e| StudyError::Settings(e.to_string()))?;
+        write_png(
+            &path,
+            &histogram(&of, 4.0, 4.0),
+            PngScale {
+                offset: 0.0,
+                scale: 1.0 / 65535.0,
+            },
+        )
+        .map_err(|e| StudyError::Settings(e.to_string()))?;
     }
     Ok(summaries)
 }
@@ -228,7 +250,9 @@ fn run(args: &StudyArgs) -> Result<ExitCode, StudyError> {
     };
     if let Some(s) = args.detector_scale {
         if !(s.is_finite() && (0.25..=1.0).contains(&s)) {
-            return Err(StudyError::Settings(format!("--detector-scale {s}: must be in [0.25, 1]")));
+            return Err(StudyError::Settings(format!(
+                "--detector-scale {s}: must be in [0.25, 1]"
+            )));
         }
         config.detector_scale = s;
     }
@@ -238,7 +262,11 @@ fn run(args: &StudyArgs) -> Result<ExitCode, StudyError> {
         "device" => config.run_spine = false,
         "spine" => config.run_device = false,
         "single" => config.single_view_only = true,
-        w => return Err(StudyError::Settings(format!("--workflows {w:?}: expected all, device, spine or single"))),
+        w => {
+            return Err(StudyError::Settings(format!(
+                "--workflows {w:?}: expected all, device, spine or single"
+            )));
+        }
     }
     let dir = args.ct.clone().unwrap_or_else(default_ct_dir);
     let t0 = Instant::now();
@@ -276,8 +304,16 @@ fn run(args: &StudyArgs) -> Result<ExitCode, StudyError> {
         bar.inc(1);
     }
     bar.finish_and_clear();
-    let name = if shards == 1 { "trials.csv".to_string() } else { format!("trials-shard-{shard}-of-{shards}.csv") };
+    let name = if shards == 1 {
+        "trials.csv".to_string()
+    } else {
+        format!("trials-shard-{shard}-of-{shards}.csv")
+    };
     let s = write_outputs(&rows, &args.out, &name)?;
-    println!("study time: {:.1} s for {} trials", t0.elapsed().as_secs_f64(), mine.len());
+    println!(
+        "study time: {:.1} s for {} trials",
+        t0.elapsed().as_secs_f64(),
+        mine.len()
+    );
     Ok(finish(&s, args))
 }

@@ -552,11 +552,12 @@ impl<'a> DrrObject<'a> {
     pub fn box_corners(&self) -> [foramen_geometry::Point<Carm>; 8] {
         let ext = self.extent_mm();
         core::array::from_fn(|c| {
-            self.carm_from_voxel.transform_point(&foramen_geometry::Point::<Voxel>::new(
-                if c & 1 == 0 { 0.0 } else { ext[0] },
-                if c & 2 == 0 { 0.0 } else { ext[1] },
-                if c & 4 == 0 { 0.0 } else { ext[2] },
-            ))
+            self.carm_from_voxel
+                .transform_point(&foramen_geometry::Point::<Voxel>::new(
+                    if c & 1 == 0 { 0.0 } else { ext[0] },
+                    if c & 2 == 0 { 0.0 } else { ext[1] },
+                    if c & 4 == 0 { 0.0 } else { ext[2] },
+                ))
         })
     }
 

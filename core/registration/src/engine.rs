@@ -200,8 +200,8 @@ impl<'a> Shot<'a> {
             .ok_or(RegistrationError::NothingVisible { shot: index })?;
         let crop_geometry = crop_geometry(geometry, &roi);
         let crop = crop_image(fixed, &roi);
-        let metric =
-            PatchGradNcc::new(&crop, config, None).map_err(|source| RegistrationError::Similarity { shot: index, source })?;
+        let metric = PatchGradNcc::new(&crop, config, None)
+            .map_err(|source| RegistrationError::Similarity { shot: index, source })?;
         let background = if statics.is_empty() {
             None
         } else {

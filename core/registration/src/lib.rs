@@ -7,10 +7,10 @@
 #![forbid(unsafe_code)]
 
 pub mod cmaes;
+pub mod engine;
+pub mod pipeline;
 pub mod pnp;
 pub mod preprocess;
-pub mod similarity;
-pub mod engine;
 pub mod se3;
-pub mod pipeline;
+pub mod similarity;
 pub mod workflows;

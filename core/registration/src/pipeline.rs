@@ -104,7 +104,11 @@ impl PreparedImage {
             .iter()
             .map(|&ds| {
                 let f = ds / scale;
-                let img = if f == 1.0 { cropped.clone() } else { downsample(&cropped, f) };
+                let img = if f == 1.0 {
+                    cropped.clone()
+                } else {
+                    downsample(&cropped, f)
+                };
                 (ds, level_geometry(&cg, f), img)
             })
             .collect();

@@ -47,7 +47,11 @@ pub fn exp(x: &[f64; 6]) -> (UnitQuaternion<f64>, Vector3<f64>) {
         (1.0 - t2 / 6.0, 0.5 - t2 / 24.0, 1.0 / 6.0 - t2 / 120.0)
     } else {
         let (s, co) = (libm::sin(theta), libm::cos(theta));
-        (s / theta, (1.0 - co) / (theta * theta), (theta - s) / (theta * theta * theta))
+        (
+            s / theta,
+            (1.0 - co) / (theta * theta),
+            (theta - s) / (theta * theta * theta),
+        )
     };
     let r = Matrix3::identity() + k * a + k2 * b;
     let vm = Matrix3::identity() + k * b + k2 * c;
@@ -102,11 +106,7 @@ pub fn log(rotation: &UnitQuaternion<f64>, translation: &Vector3<f64>) -> [f64; 
     let (w, v) = if q.w < 0.0 { (-q.w, -q.imag()) } else { (q.w, q.imag()) };
     let s = libm::sqrt(v.x * v.x + v.y * v.y + v.z * v.z);
     let theta = 2.0 * libm::atan2(s, w);
-    let omega = if s < 1e-300 {
-        Vector3::zeros()
-    } else {
-        v * (theta / s)
-    };
+    let omega = if s < 1e-300 { Vector3::zeros() } else { v * (theta / s) };
     let k = hat(&omega);
     // V⁻¹ = I − ½[ω]× + (1/θ² − (1 + cos θ)/(2 θ sin θ)) [ω]×²
     let coef = if theta < SMALL_ANGLE {

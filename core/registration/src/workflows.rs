@@ -79,7 +79,10 @@ pub fn device(
 /// view `k`'s images alone, whose camera is view `k`'s source: this function is where that
 /// pose takes the [`CarmView`] frame.
 #[must_use]
-pub fn view_from_ref(carm_k_from_device: &Pose<Carm, Device>, carm0_from_device: &Pose<Carm, Device>) -> Pose<CarmView, Carm> {
+pub fn view_from_ref(
+    carm_k_from_device: &Pose<Carm, Device>,
+    carm0_from_device: &Pose<Carm, Device>,
+) -> Pose<CarmView, Carm> {
     let k: Pose<CarmView, Device> = Pose::from_isometry(*carm_k_from_device.isometry());
     k * carm0_from_device.inverse()
 }
@@ -120,7 +123,15 @@ pub fn multi_view_device(
     let mut per_view = Vec::with_capacity(images.len());
     let mut runs = Vec::new();
     for (k, imgs) in images.iter().enumerate() {
-        let r = device(imgs, model, pivot, initial[k], relative, single, seed.wrapping_add(100 * k as u64))?;
+        let r = device(
+            imgs,
+            model,
+            pivot,
+            initial[k],
+            relative,
+            single,
+            seed.wrapping_add(100 * k as u64),
+        )?;
         per_view.push(r.pose);
         runs.push(r.run);
     }
@@ -244,11 +255,7 @@ pub fn vertebra_by_vertebra(
             levels.extend(r.levels.iter().cloned());
         }
     }
-    let deltas = poses
-        .iter()
-        .zip(initial)
-        .map(|(p, i)| *p * i.inverse())
-        .collect();
+    let deltas = poses.iter().zip(initial).map(|(p, i)| *p * i.inverse()).collect();
     Ok(Registered {
         pose: poses,
         run: RunResult { deltas, levels },

@@ -21,7 +21,10 @@ fn phantom<S: foramen_geometry::Frame>(n: [usize; 3]) -> Volume<S> {
             for i in 0..nx {
                 let (x, y, z) = (i as f64, j as f64, k as f64);
                 let mut v = 0.0;
-                if (4.0..nx as f64 - 4.0).contains(&x) && (4.0..ny as f64 - 4.0).contains(&y) && (4.0..nz as f64 - 4.0).contains(&z) {
+                if (4.0..nx as f64 - 4.0).contains(&x)
+                    && (4.0..ny as f64 - 4.0).contains(&y)
+                    && (4.0..nz as f64 - 4.0).contains(&z)
+                {
                     v += 0.01;
                 }
                 if (x - 8.0).powi(2) + (y - 10.0).powi(2) < 6.0 {
@@ -38,7 +41,13 @@ fn phantom<S: foramen_geometry::Frame>(n: [usize; 3]) -> Volume<S> {
         }
     }
     let centre = Vector3::new(nx as f64 - 1.0, ny as f64 - 1.0, nz as f64 - 1.0) * -0.5;
-    Volume::new(n, [1.0; 3], Pose::<S, Voxel>::from_parts(centre, UnitQuaternion::identity()), data).expect("phantom")
+    Volume::new(
+        n,
+        [1.0; 3],
+        Pose::<S, Voxel>::from_parts(centre, UnitQuaternion::identity()),
+        data,
+    )
+    .expect("phantom")
 }
 
 /// A detector of 1536 × 0.194 mm pixels binned to `w` px.
@@ -102,7 +111,10 @@ fn a_single_object_is_recovered_from_one_view() {
     // (the classic single-view ambiguity): check the in-plane error of its centre.
     let d = r.pose.origin() - truth.origin();
     let lateral = (d.v.x * d.v.x + d.v.y * d.v.y).sqrt();
-    println!("single view: {t0:.2} mm {r0:.2}° → {t:.3} mm {a:.3}° (across the beam {lateral:.3} mm, depth {:.3} mm)", d.v.z);
+    println!(
+        "single view: {t0:.2} mm {r0:.2}° → {t:.3} mm {a:.3}° (across the beam {lateral:.3} mm, depth {:.3} mm)",
+        d.v.z
+    );
     assert!(lateral < 0.5 && a < 2.0, "{lateral} mm across, {a}°");
     // Deterministic: the same seed gives the same bits.
     let img2 = PreparedImage::new(&fixed, &g, 30, &s.factors(), 512.0 / 1536.0, Pose::identity_between()).unwrap();
@@ -123,12 +135,20 @@ fn the_multi_view_device_registration_recovers_the_views_and_the_device() {
             Pose::<Carm, CarmView>::from_parts(iso - r * iso, r).inverse()
         })
         .collect();
-    let truth: Pose<Carm, Device> =
-        Pose::from_parts(Vector3::new(-5.0, 6.0, 690.0), UnitQuaternion::from_euler_angles(2.5, 0.3, -0.4));
+    let truth: Pose<Carm, Device> = Pose::from_parts(
+        Vector3::new(-5.0, 6.0, 690.0),
+        UnitQuaternion::from_euler_angles(2.5, 0.3, -0.4),
+    );
     let configs: Vec<Pose<Device, Device>> = vec![
         Pose::identity(),
-        Pose::from_parts(Vector3::new(10.0, -5.0, 3.0), UnitQuaternion::from_euler_angles(0.1, 0.15, -0.1)),
-        Pose::from_parts(Vector3::new(-8.0, 7.0, -4.0), UnitQuaternion::from_euler_angles(-0.12, 0.05, 0.2)),
+        Pose::from_parts(
+            Vector3::new(10.0, -5.0, 3.0),
+            UnitQuaternion::from_euler_angles(0.1, 0.15, -0.1),
+        ),
+        Pose::from_parts(
+            Vector3::new(-8.0, 7.0, -4.0),
+            UnitQuaternion::from_euler_angles(-0.12, 0.05, 0.2),
+        ),
     ];
     let s = schedule();
     let mut refine = s.clone();
@@ -139,7 +159,11 @@ fn the_multi_view_device_registration_recovers_the_views_and_the_device() {
             configs
                 .iter()
                 .map(|c| {
-                    let fixed = render(&g, &[DrrObject::new(&model, truth * *c).in_view(v)], &DrrSettings::default());
+                    let fixed = render(
+                        &g,
+                        &[DrrObject::new(&model, truth * *c).in_view(v)],
+                        &DrrSettings::default(),
+                    );
                     PreparedImage::new(&fixed, &g, 20, &s.factors(), 0.25, Pose::identity_between()).unwrap()
                 })
                 .collect()
