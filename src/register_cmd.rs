@@ -257,7 +257,8 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
     let factors = schedule.factors();
     let prep = |i: usize| -> Result<PreparedImage, String> {
         let (img, g) = &l.images[i];
-        let scale = (REFERENCE_PIXEL_MM / g.pixel_mm).min(1.0);
+        // Snap to the binning factor the pitch implies (0.194/0.776 = 0.25 up to rounding).
+        let scale = ((REFERENCE_PIXEL_MM / g.pixel_mm * 1e6).round() / 1e6).min(1.0);
         PreparedImage::new(img, g, spec.settings.crop_px, &factors, scale, Pose::identity_between())
             .map_err(|e| format!("image {} ({}): {e}", i, spec.images[i].file.display()))
     };

@@ -105,6 +105,9 @@ pub enum RegistrationError {
         /// What was not finite.
         what: String,
     },
+    /// A setting is out of its range, or inputs do not fit together.
+    #[error("{0}")]
+    Setting(String),
     /// The optimiser refused its settings.
     #[error("optimiser: {0}")]
     Optimiser(#[from] CmaesError),

@@ -74,10 +74,10 @@ impl PreparedImage {
         scale: f64,
         view_from_ref: Pose<CarmView, Carm>,
     ) -> Result<Self, RegistrationError> {
-        if !(scale.is_finite() && scale > 0.0 && scale <= 1.0) {
-            return Err(RegistrationError::NonFinite {
-                what: format!("image scale {scale}"),
-            });
+        if !(scale.is_finite() && scale > 0.0 && scale <= 1.0 + 1e-9) {
+            return Err(RegistrationError::Setting(format!(
+                "image scale {scale} must be in (0, 1]"
+            )));
         }
         let crop_px = (crop_px as f64 * scale).round() as usize;
         if line_integral.width != geometry.width
@@ -93,10 +93,14 @@ impl PreparedImage {
                 want_h: geometry.height,
             });
         }
-        if let Some(ds) = levels.iter().find(|d| !(d.is_finite() && **d > 0.0 && **d <= scale)) {
-            return Err(RegistrationError::NonFinite {
-                what: format!("pyramid factor {ds} for an image at scale {scale}"),
-            });
+        // A scale computed from pixel pitches may miss a level factor by rounding.
+        if let Some(ds) = levels
+            .iter()
+            .find(|d| !(d.is_finite() && **d > 0.0 && **d <= scale * (1.0 + 1e-9)))
+        {
+            return Err(RegistrationError::Setting(format!(
+                "pyramid factor {ds} needs an image of at least that resolution; this one is at scale {scale}"
+            )));
         }
         let cropped = crop_border(line_integral, crop_px);
         let cg = cropped_geometry(geometry, crop_px);
