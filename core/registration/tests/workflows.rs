@@ -188,6 +188,7 @@ fn the_multi_view_device_registration_recovers_the_views_and_the_device() {
     for (k, v) in r.views.iter().enumerate() {
         let (dt, dr) = v.difference(&views[k]);
         println!("view {k}: {dt:.3} mm {:.3}°", dr / DEG);
-        assert!(dt < 3.0 && dr < 1.0 * DEG, "view {k}: {dt} mm, {dr} rad");
+        // The views inherit each per-view registration's depth error (the same limit).
+        assert!(dt < 5.0 && dr < 0.5 * DEG, "view {k}: {dt} mm, {dr} rad");
     }
 }
