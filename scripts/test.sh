@@ -37,3 +37,6 @@ echo "== reduced simulation study: 10 seeded trials of the single-view workflows
 # reduced run uses the test profile's build (already compiled above) and fails on a regression
 # past the CI gate of sim/study/src/report.rs (ci_threshold).
 cargo run --profile test --quiet -- study --preset ci --trials 10 --workflows single --check ci --out target/study-ci
+
+echo "== reduced study of the automatic initialisation (no manual start), success rate gated"
+cargo run --profile test --quiet -- study --preset ci --trials 6 --workflows auto --check ci --out target/study-ci-auto

@@ -54,9 +54,10 @@ pub struct StudyArgs {
     /// runs: 384² images, two device configurations, smaller searches).
     #[arg(long, default_value = "full")]
     preset: String,
-    /// Which workflows: `all`, `device`, `spine` (then the multi-view spine workflows use the
-    /// true C-arm views instead of those the device registration recovers), or `single` (the
-    /// single-view device, rigid spine and vertebra-by-vertebra workflows only).
+    /// Which workflows: `all`, `device`, `spine`, `single` (the single-view device, rigid spine
+    /// and vertebra-by-vertebra workflows only), or `auto` (the automatic initialisation of the
+    /// spine alone). The multi-view workflows of Table I run in the simulated C-arm views;
+    /// `multi_view_device_recovered` and `recovered_views` score the views the device recovers.
     #[arg(long, default_value = "all")]
     workflows: String,
     /// The trial `--export` writes.
@@ -261,10 +262,18 @@ fn run(args: &StudyArgs) -> Result<ExitCode, StudyError> {
         "all" => {}
         "device" => config.run_spine = false,
         "spine" => config.run_device = false,
-        "single" => config.single_view_only = true,
+        "single" => {
+            config.single_view_only = true;
+            config.auto_init = None;
+        }
+        "auto" => {
+            config.run_device = false;
+            config.single_view_only = true;
+            config.manual_spine = false;
+        }
         w => {
             return Err(StudyError::Settings(format!(
-                "--workflows {w:?}: expected all, device, spine or single"
+                "--workflows {w:?}: expected all, device, spine, single or auto"
             )));
         }
     }

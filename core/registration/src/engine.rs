@@ -45,6 +45,7 @@ use rayon::prelude::{IndexedParallelIterator, IntoParallelRefIterator, ParallelI
 use serde::{Deserialize, Serialize};
 
 use crate::cmaes::{self, CmaesError, CmaesResult, CmaesSettings, StopReason};
+use crate::neldermead::{self, NelderMeadSettings};
 use crate::preprocess::SMOOTH_KERNEL_WIDTH;
 use crate::se3;
 use crate::similarity::{PatchGradNcc, PatchGradNccConfig, SimilarityError};
@@ -498,6 +499,12 @@ pub struct Outcome {
     pub stop: StopReason,
     /// Spread (standard deviation) of the final population per parameter (rad, mm).
     pub final_population_spread: Vec<f64>,
+    /// Cost evaluations of the local refiner after CMA-ES (0 when the level has none).
+    #[serde(default)]
+    pub local_evaluations: usize,
+    /// Cost improvement the local refiner made (`≥ 0`; 0 when it found nothing better).
+    #[serde(default)]
+    pub local_gain: f64,
 }
 
 /// Runs CMA-ES on `problem` from `x = 0` with `settings` (σ per parameter, population, limits,
@@ -506,16 +513,65 @@ pub struct Outcome {
 /// # Errors
 /// [`RegistrationError::Optimiser`] for invalid settings.
 pub fn optimise(problem: &Problem<'_>, settings: &CmaesSettings) -> Result<Outcome, RegistrationError> {
+    optimise_then_refine(problem, settings, None)
+}
+
+/// [`optimise`], then (with `local`) a Nelder–Mead search from CMA-ES's best point whose
+/// initial simplex steps are the final population's spread (floored at 0.01° and 0.01 mm, so
+/// a collapsed population still probes its neighbourhood). The refined point replaces CMA-ES's
+/// only if its cost is lower; [`Outcome::local_gain`] says by how much.
+///
+/// # Errors
+/// [`RegistrationError::Optimiser`] for invalid settings; [`RegistrationError::Setting`] if
+/// the refiner refuses its start.
+pub fn optimise_then_refine(
+    problem: &Problem<'_>,
+    settings: &CmaesSettings,
+    local: Option<&NelderMeadSettings>,
+) -> Result<Outcome, RegistrationError> {
     let x0 = vec![0.0; problem.dim()];
     let r: CmaesResult = cmaes::minimize(&x0, settings, |xs| problem.costs(xs))?;
-    let shot_similarity = problem.shot_similarities(&r.x);
+    let (mut x, mut cost, mut local_evaluations, mut local_gain) = (r.x, r.f, 0, 0.0);
+    if let Some(nm) = local {
+        let floor = [
+            1e-2f64.to_radians(),
+            1e-2f64.to_radians(),
+            1e-2f64.to_radians(),
+            1e-2,
+            1e-2,
+            1e-2,
+        ];
+        let steps: Vec<f64> = r
+            .final_population_spread
+            .iter()
+            .enumerate()
+            .map(|(i, s)| {
+                if s.is_finite() {
+                    s.max(floor[i % 6])
+                } else {
+                    floor[i % 6]
+                }
+            })
+            .collect();
+        let m = neldermead::minimize(&x, &steps, nm, |xs| problem.costs(xs))
+            .map_err(|e| RegistrationError::Setting(format!("local refiner: {e}")))?;
+        local_evaluations = m.evaluations;
+        if m.f < cost {
+            local_gain = cost - m.f;
+            x = m.x;
+            cost = m.f;
+        }
+    }
+    let shot_similarity = problem.shot_similarities(&x);
     Ok(Outcome {
-        x: r.x,
-        cost: r.f,
+        x,
+        cost,
         shot_similarity,
         iterations: r.iterations,
         evaluations: r.evaluations,
         stop: r.stop,
         final_population_spread: r.final_population_spread,
+        local_evaluations,
+        local_gain,
     })
 }

@@ -1,5 +1,5 @@
 //! Intra-operative 2D/3D registration for Foramen: image preprocessing, the patch
-//! gradient-NCC similarity, the CMA-ES optimiser, and PnP (EPnP + refinement + RANSAC) with the
+//! gradient-NCC similarity, the CMA-ES optimiser with a Nelder–Mead local refiner, and PnP (EPnP + refinement + RANSAC) with the
 //! paired-point 3D/3D fit.
 //!
 //! Deterministic by construction: every random number comes from a seeded RNG passed in, and
@@ -8,6 +8,7 @@
 
 pub mod cmaes;
 pub mod engine;
+pub mod neldermead;
 pub mod pipeline;
 pub mod pnp;
 pub mod preprocess;

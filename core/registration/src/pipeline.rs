@@ -14,7 +14,8 @@ use foramen_imaging::image::Image;
 use serde::{Deserialize, Serialize};
 
 use crate::cmaes::CmaesSettings;
-use crate::engine::{Appearance, Outcome, Prior, Problem, RegistrationError, Shot, optimise};
+use crate::engine::{Appearance, Outcome, Prior, Problem, RegistrationError, Shot, optimise_then_refine};
+use crate::neldermead::NelderMeadSettings;
 use crate::preprocess::{crop_border, downsample, downsampled_len};
 use crate::se3;
 use crate::similarity::PatchGradNccConfig;
@@ -145,6 +146,9 @@ pub struct Level {
     /// This level's DRR step (mm) as a multiple of the schedule's (`1` = the schedule's).
     #[serde(default = "one")]
     pub step_factor: f64,
+    /// A Nelder–Mead search after CMA-ES on this level (`None`: CMA-ES alone).
+    #[serde(default)]
+    pub local: Option<NelderMeadSettings>,
 }
 
 fn one() -> f64 {
@@ -180,6 +184,7 @@ impl Schedule {
                     tol_x: 1e-2,
                     margin_mm: 20.0,
                     step_factor: 2.0,
+                    local: None,
                 },
                 Level {
                     ds: 0.25,
@@ -190,6 +195,7 @@ impl Schedule {
                     tol_x: 1e-2,
                     margin_mm: 6.0,
                     step_factor: 1.0,
+                    local: None,
                 },
             ],
             prior: None,
@@ -309,13 +315,15 @@ pub fn run(
         settings.tol_x = level.tol_x;
         settings.seed = seed.wrapping_add(li as u64);
         let t0 = std::time::Instant::now();
-        let outcome = optimise(&problem, &settings)?;
+        let outcome = optimise_then_refine(&problem, &settings, level.local.as_ref())?;
         tracing::debug!(
             level = li,
             ds = level.ds,
             shots = problem.shots().len(),
             generations = outcome.iterations,
             evaluations = outcome.evaluations,
+            local_evaluations = outcome.local_evaluations,
+            local_gain = outcome.local_gain,
             stop = ?outcome.stop,
             similarity = ?outcome.shot_similarity,
             seconds = t0.elapsed().as_secs_f64(),

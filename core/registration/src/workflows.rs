@@ -4,7 +4,7 @@
 //! |---|---|---|---|
 //! | single-view device | [`device`] with one image | device | 1 |
 //! | joint device, eq. 1 | [`device`] with `J` images of one view | device, `J` appearances through `T_{D0←Dj}` | `J` |
-//! | multi-view device, eq. 2 | [`multi_view_device`] | device, every view and configuration | `K·J` |
+//! | multi-view device, eq. 2 | [`multi_view_device`] (views recovered), [`device_in_views`] (views given) | device, every view and configuration | `K·J` |
 //! | rigid spine, eq. 3 | [`rigid_spine`] | all vertebrae as one body | 1 (or `K`) |
 //! | vertebra-by-vertebra, eq. 4 | [`vertebra_by_vertebra`] | each vertebra in turn, the others static | `K` |
 //!
@@ -55,9 +55,11 @@ pub fn device(
     seed: u64,
 ) -> Result<Registered<Pose<Carm, Device>>, RegistrationError> {
     if relative.len() != images.len() {
-        return Err(RegistrationError::NonFinite {
-            what: format!("{} device configurations for {} images", relative.len(), images.len()),
-        });
+        return Err(RegistrationError::Setting(format!(
+            "{} device configurations for {} images",
+            relative.len(),
+            images.len()
+        )));
     }
     let moving = Moving {
         appearances: relative
@@ -136,10 +138,58 @@ pub fn multi_view_device(
         runs.push(r.run);
     }
     let views: Vec<Pose<CarmView, Carm>> = per_view.iter().map(|p| view_from_ref(p, &per_view[0])).collect();
+    let r = device_in_views(
+        images,
+        &views,
+        model,
+        pivot,
+        per_view[0],
+        relative,
+        refine,
+        seed.wrapping_add(1000),
+    )?;
+    runs.push(r.run);
+    Ok(MultiViewDevice {
+        device: r.pose,
+        views,
+        runs,
+    })
+}
+
+/// The device registered in every image of every view at once, the views `T_{Ck←C0}` given
+/// (eq. 2's optimisation): `images[k][j]` is view `k`, configuration `j` (`relative[j]`);
+/// `initial` is `T_{C0←D0}`. [`multi_view_device`] calls it with the views it recovered; with
+/// views known from elsewhere (a calibrated C-arm, or a simulation's truth) it is the paper's
+/// multi-view device registration on its own.
+///
+/// # Errors
+/// [`RegistrationError`] as [`device`]; [`RegistrationError::Empty`] if the views and images
+/// disagree in number.
+#[allow(clippy::too_many_arguments)]
+pub fn device_in_views(
+    images: &[Vec<PreparedImage>],
+    views: &[Pose<CarmView, Carm>],
+    model: &PreparedVolume<Device>,
+    pivot: &Point<Device>,
+    initial: Pose<Carm, Device>,
+    relative: &[Pose<Device, Device>],
+    schedule: &Schedule,
+    seed: u64,
+) -> Result<Registered<Pose<Carm, Device>>, RegistrationError> {
+    if images.is_empty() || views.len() != images.len() {
+        return Err(RegistrationError::Empty);
+    }
     // Every image, placed in its view.
     let mut all = Vec::new();
     let mut rel = Vec::new();
     for (k, imgs) in images.iter().enumerate() {
+        if imgs.len() > relative.len() {
+            return Err(RegistrationError::Setting(format!(
+                "{} images in view {k} for {} device configurations",
+                imgs.len(),
+                relative.len()
+            )));
+        }
         for (j, img) in imgs.iter().enumerate() {
             let mut img = img.clone();
             img.view_from_ref = views[k];
@@ -147,13 +197,7 @@ pub fn multi_view_device(
             rel.push(relative[j]);
         }
     }
-    let r = device(&all, model, pivot, per_view[0], &rel, refine, seed.wrapping_add(1000))?;
-    runs.push(r.run);
-    Ok(MultiViewDevice {
-        device: r.pose,
-        views,
-        runs,
-    })
+    device(&all, model, pivot, initial, &rel, schedule, seed)
 }
 
 /// The pivot of a set of vertebrae: the mean of their centroids, in the camera.
@@ -259,5 +303,97 @@ pub fn vertebra_by_vertebra(
     Ok(Registered {
         pose: poses,
         run: RunResult { deltas, levels },
+    })
+}
+
+/// Settings of [`automatic_rigid_spine`]: where to start and how hard to look from each start.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AutoInitSettings {
+    /// Start offsets from the nominal pose, in the reference camera's axes (mm; camera y runs
+    /// along the patient's long axis in the AP view, where the C-arm's centring is least sure).
+    pub offsets_mm: Vec<[f64; 3]>,
+    /// The short search run from every start (normally one coarse level at ds 0.125).
+    pub search: Schedule,
+}
+
+impl Default for AutoInitSettings {
+    fn default() -> Self {
+        let deg = core::f64::consts::PI / 180.0;
+        let mut search = Schedule::standard();
+        search.levels.truncate(1);
+        let l = &mut search.levels[0];
+        l.population = 12;
+        l.max_iterations = 15;
+        l.sigma = [4.0 * deg, 4.0 * deg, 4.0 * deg, 6.0, 8.0, 12.0];
+        l.margin_mm = 30.0;
+        l.step_factor = 4.0;
+        Self {
+            offsets_mm: [-24.0, 0.0, 24.0].iter().map(|y| [0.0, *y, 0.0]).collect(),
+            search,
+        }
+    }
+}
+
+/// What [`automatic_rigid_spine`] found.
+#[derive(Clone, Debug)]
+pub struct AutoInit {
+    /// The rigid spine registered from the best start.
+    pub registered: Registered<Pose<Carm, Ct>>,
+    /// Which start won (index into [`AutoInitSettings::offsets_mm`]).
+    pub start: usize,
+    /// Each start's final cost after its search (lower is better).
+    pub start_costs: Vec<f64>,
+}
+
+/// Rigid spine registration with no manual initialisation: from the nominal pose (the C-arm's
+/// set-up: e.g. the CT's spine centre at the isocentre in an AP view) it runs a short coarse
+/// search from every start offset, keeps the start whose search ends at the lowest cost (ties:
+/// the first), and runs `schedule` from there ([`rigid_spine`]). This replaces the paper's
+/// eight manually annotated landmarks.
+///
+/// # Errors
+/// [`RegistrationError::Empty`] with no start offsets; otherwise as [`rigid_spine`].
+pub fn automatic_rigid_spine(
+    images: &[PreparedImage],
+    vertebrae: &[VertebraObject<'_>],
+    context: Option<&PreparedVolume<Ct>>,
+    nominal: Pose<Carm, Ct>,
+    auto: &AutoInitSettings,
+    schedule: &Schedule,
+    seed: u64,
+) -> Result<AutoInit, RegistrationError> {
+    if auto.offsets_mm.is_empty() {
+        return Err(RegistrationError::Empty);
+    }
+    let mut best: Option<(usize, f64, Pose<Carm, Ct>)> = None;
+    let mut start_costs = Vec::with_capacity(auto.offsets_mm.len());
+    for (i, o) in auto.offsets_mm.iter().enumerate() {
+        if !o.iter().all(|v| v.is_finite()) {
+            return Err(RegistrationError::NonFinite {
+                what: format!("start offset {i} {o:?}"),
+            });
+        }
+        let shift = Pose::<Carm, Carm>::from_parts(nalgebra::Vector3::from(*o), nalgebra::UnitQuaternion::identity());
+        let r = rigid_spine(
+            images,
+            vertebrae,
+            context,
+            shift * nominal,
+            &auto.search,
+            seed.wrapping_add(31 * i as u64),
+        )?;
+        let cost = r.run.levels.last().map_or(f64::INFINITY, |l| l.cost);
+        let cost = if cost.is_nan() { f64::INFINITY } else { cost };
+        start_costs.push(cost);
+        if best.as_ref().is_none_or(|b| cost < b.1) {
+            best = Some((i, cost, r.pose));
+        }
+    }
+    let (start, _, pose) = best.ok_or(RegistrationError::Empty)?;
+    let registered = rigid_spine(images, vertebrae, context, pose, schedule, seed)?;
+    Ok(AutoInit {
+        registered,
+        start,
+        start_costs,
     })
 }

@@ -192,3 +192,171 @@ fn the_multi_view_device_registration_recovers_the_views_and_the_device() {
         assert!(dt < 5.0 && dr < 0.5 * DEG, "view {k}: {dt} mm, {dr} rad");
     }
 }
+
+/// The device phantom, its true pose, the views, the configurations and the images.
+type DeviceScene = (
+    Volume<Device>,
+    Pose<Carm, Device>,
+    Vec<Pose<CarmView, Carm>>,
+    Vec<Pose<Device, Device>>,
+    Vec<Vec<PreparedImage>>,
+);
+
+/// The device phantom seen from three known views in two configurations.
+fn three_view_device_scene() -> DeviceScene {
+    let model: Volume<Device> = phantom([30, 26, 22]);
+    let g = detector(384);
+    let iso = Vector3::new(0.0, 0.0, 700.0);
+    let views: Vec<Pose<CarmView, Carm>> = [0.0, 22.0, -21.0]
+        .iter()
+        .map(|a: &f64| {
+            let r = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), a * DEG);
+            Pose::<Carm, CarmView>::from_parts(iso - r * iso, r).inverse()
+        })
+        .collect();
+    let truth: Pose<Carm, Device> = Pose::from_parts(
+        Vector3::new(-5.0, 6.0, 690.0),
+        UnitQuaternion::from_euler_angles(2.5, 0.3, -0.4),
+    );
+    let configs: Vec<Pose<Device, Device>> = vec![
+        Pose::identity(),
+        Pose::from_parts(
+            Vector3::new(10.0, -5.0, 3.0),
+            UnitQuaternion::from_euler_angles(0.1, 0.15, -0.1),
+        ),
+    ];
+    let factors = schedule().factors();
+    let images = views
+        .iter()
+        .map(|v| {
+            configs
+                .iter()
+                .map(|c| {
+                    let fixed = render(
+                        &g,
+                        &[DrrObject::new(&model, truth * *c).in_view(v)],
+                        &DrrSettings::default(),
+                    );
+                    PreparedImage::new(&fixed, &g, 20, &factors, 0.25, Pose::identity_between()).unwrap()
+                })
+                .collect()
+        })
+        .collect();
+    (model, truth, views, configs, images)
+}
+
+#[test]
+fn with_the_views_known_the_multi_view_device_registration_removes_the_depth_error() {
+    let (model, truth, views, configs, images) = three_view_device_scene();
+    let prepared = PreparedVolume::new(&model);
+    let mut refine = schedule();
+    refine.levels.remove(0);
+    // A start 3 mm deep and 2 mm across, 2° off: what a single-view joint registration leaves.
+    let init = perturb(truth, [1.0, -1.5, 1.0], [1.0, -1.5, 3.0]);
+    let r =
+        workflows::device_in_views(&images, &views, &prepared, &Point::origin(), init, &configs, &refine, 5).unwrap();
+    let (t0, a0) = error(&truth, &init);
+    let (t, a) = error(&truth, &r.pose);
+    println!("device in known views: {t0:.2} mm {a0:.2}° → {t:.3} mm {a:.3}°");
+    // Measured 0.02 mm 0.03°; three views fix the depth a single view leaves open.
+    assert!(t < 0.2 && a < 0.2, "{t} mm {a}°");
+    // Views and images must agree in number.
+    assert!(
+        workflows::device_in_views(
+            &images,
+            &views[..2],
+            &prepared,
+            &Point::origin(),
+            init,
+            &configs,
+            &refine,
+            5
+        )
+        .is_err()
+    );
+}
+
+#[test]
+fn the_local_refiner_never_ends_worse_and_is_deterministic() {
+    let vol: Volume<Ct> = phantom([32, 28, 20]);
+    let g = detector(384);
+    let truth: Pose<Carm, Ct> = Pose::from_parts(
+        Vector3::new(2.0, 3.0, 700.0),
+        UnitQuaternion::from_euler_angles(-0.2, 0.4, 0.1),
+    );
+    let fixed = render(&g, &[DrrObject::new(&vol, truth)], &DrrSettings::default());
+    let mut s = schedule();
+    s.levels.remove(0);
+    s.levels[0].max_iterations = 10;
+    let img = PreparedImage::new(&fixed, &g, 20, &s.factors(), 0.25, Pose::identity_between()).unwrap();
+    let prepared = PreparedVolume::new(&vol);
+    let obj = VertebraObject {
+        volume: &prepared,
+        centroid: Point::origin(),
+    };
+    let init = perturb(truth, [1.0, -1.0, 0.5], [0.8, -0.5, 1.0]);
+    let plain = workflows::rigid_spine(std::slice::from_ref(&img), &[obj], None, init, &s, 3).unwrap();
+    let mut sl = s.clone();
+    sl.levels[0].local = Some(foramen_registration::neldermead::NelderMeadSettings {
+        max_evaluations: 120,
+        ..Default::default()
+    });
+    let local = workflows::rigid_spine(std::slice::from_ref(&img), &[obj], None, init, &sl, 3).unwrap();
+    let (lp, ll) = (&plain.run.levels[0], &local.run.levels[0]);
+    println!(
+        "CMA-ES alone cost {:.6}, then Nelder–Mead {:.6} ({} evaluations); errors {:?} → {:?}",
+        lp.cost,
+        ll.cost,
+        ll.local_evaluations,
+        error(&truth, &plain.pose),
+        error(&truth, &local.pose)
+    );
+    assert_eq!(lp.local_evaluations, 0);
+    assert!(ll.local_evaluations > 0 && ll.cost <= lp.cost && ll.local_gain >= 0.0);
+    assert!((lp.cost - ll.cost - ll.local_gain).abs() < 1e-12);
+    let again = workflows::rigid_spine(&[img], &[obj], None, init, &sl, 3).unwrap();
+    assert_eq!(again.pose.to_raw(), local.pose.to_raw());
+}
+
+#[test]
+fn the_automatic_initialisation_finds_an_object_far_from_its_nominal_pose() {
+    let vol: Volume<Ct> = phantom([32, 28, 20]);
+    let g = detector(384);
+    let truth: Pose<Carm, Ct> = Pose::from_parts(
+        Vector3::new(2.0, 3.0, 700.0),
+        UnitQuaternion::from_euler_angles(-0.2, 0.4, 0.1),
+    );
+    let fixed = render(&g, &[DrrObject::new(&vol, truth)], &DrrSettings::default());
+    let s = schedule();
+    let auto = workflows::AutoInitSettings::default();
+    let factors = {
+        let mut f = s.factors();
+        f.extend(
+            auto.search
+                .factors()
+                .iter()
+                .filter(|d| !f.contains(d))
+                .collect::<Vec<_>>(),
+        );
+        f
+    };
+    let img = PreparedImage::new(&fixed, &g, 20, &factors, 0.25, Pose::identity_between()).unwrap();
+    let prepared = PreparedVolume::new(&vol);
+    let obj = VertebraObject {
+        volume: &prepared,
+        centroid: Point::origin(),
+    };
+    // The nominal pose is 27 mm off along the long axis and 4 mm across: outside a single
+    // search's reach (its σ is 8 mm there), inside the multi-start grid's.
+    let nominal = perturb(truth, [2.0, -2.0, 1.0], [4.0, -27.0, 3.0]);
+    let r = workflows::automatic_rigid_spine(&[img], &[obj], None, nominal, &auto, &s, 9).unwrap();
+    let d = r.registered.pose.origin() - truth.origin();
+    let lateral = (d.v.x * d.v.x + d.v.y * d.v.y).sqrt();
+    println!(
+        "automatic initialisation: start {} won, costs {:?}; across the beam {lateral:.3} mm",
+        r.start, r.start_costs
+    );
+    assert!(lateral < 1.0, "{lateral} mm");
+    // The winner is the start nearest the truth (offset +24 mm, index 2).
+    assert_eq!(r.start, 2, "costs {:?}", r.start_costs);
+}

@@ -146,7 +146,7 @@ pub struct Summary {
     pub rot_mean: f64,
     /// Its sample standard deviation.
     pub rot_std: f64,
-    /// Fraction of trials within 2 mm and 2° (every object).
+    /// Fraction of trials that [`succeeded`] (within 2 mm and 2° for every object).
     pub success: f64,
     /// Median seconds per trial.
     pub median_seconds: f64,
@@ -166,6 +166,23 @@ fn mean_std(v: &[f64]) -> (f64, f64) {
     (m, var.sqrt())
 }
 
+/// Whether a trial of a workflow counts as a success: every object within 2 mm and 2° (the
+/// issue's criterion), except the automatic initialisation, which succeeds when it lands in the
+/// fine registration's capture range: the vertebrae's mean translation error ≤ 5 mm (its
+/// rotation error is the simulated deformation, which no rigid pose can undo; a wrong-level
+/// solution is ≥ 25 mm off).
+#[must_use]
+pub fn succeeded(r: &Row) -> bool {
+    if r.workflow.starts_with("auto_init") {
+        r.trans_mm <= AUTO_INIT_CAPTURE_MM
+    } else {
+        r.max_trans_mm <= 2.0 && r.max_rot_deg <= 2.0
+    }
+}
+
+/// The automatic initialisation's success bound (mm, mean over vertebrae): see [`succeeded`].
+pub const AUTO_INIT_CAPTURE_MM: f64 = 5.0;
+
 /// The summary per workflow, in workflow name order.
 #[must_use]
 pub fn summarise(rows: &[Row]) -> Vec<Summary> {
@@ -179,10 +196,7 @@ pub fn summarise(rows: &[Row]) -> Vec<Summary> {
             let a: Vec<f64> = rs.iter().map(|r| r.rot_deg).collect();
             let (tm, ts) = mean_std(&t);
             let (am, as_) = mean_std(&a);
-            let ok = rs
-                .iter()
-                .filter(|r| r.max_trans_mm <= 2.0 && r.max_rot_deg <= 2.0)
-                .count();
+            let ok = rs.iter().filter(|r| succeeded(r)).count();
             let mut secs: Vec<f64> = rs.iter().map(|r| r.seconds).collect();
             secs.sort_by(f64::total_cmp);
             Summary {
@@ -231,7 +245,7 @@ pub fn target(workflow: &str) -> Option<(f64, f64, f64)> {
 #[must_use]
 pub fn table(summaries: &[Summary]) -> String {
     let mut s = String::from(
-        "| workflow | n | translation (mm) | rotation (deg) | within 2 mm & 2° | median s | paper (mm, deg) | target |\n|---|---|---|---|---|---|---|---|\n",
+        "| workflow | n | translation (mm) | rotation (deg) | success¹ | median s | paper (mm, deg) | target |\n|---|---|---|---|---|---|---|---|\n",
     );
     for m in summaries {
         let paper = paper_value(&m.workflow).map_or("—".to_string(), |p| {
@@ -262,6 +276,11 @@ pub fn table(summaries: &[Summary]) -> String {
             tgt
         );
     }
+    let _ = write!(
+        s,
+        "\n¹ every object within 2 mm and 2°; for `auto_init_*`, the vertebrae's mean translation \
+         within {AUTO_INIT_CAPTURE_MM} mm (the fine registration's capture range).\n"
+    );
     s
 }
 
@@ -315,7 +334,20 @@ pub fn ci_threshold(workflow: &str) -> Option<(f64, f64)> {
     })
 }
 
-/// The workflows whose summary misses [`ci_threshold`].
+/// CI's gate on the success rate of the reduced study's automatic initialisation
+/// (`--preset ci --workflows auto`): below what CI measured (README), so that a regression fails.
+#[must_use]
+pub fn ci_success_gate(workflow: &str) -> Option<f64> {
+    Some(match workflow {
+        "auto_init_rigid_spine" => CI_AUTO_INIT_SUCCESS,
+        _ => return None,
+    })
+}
+
+/// The automatic initialisation's success-rate gate in CI (see [`ci_success_gate`]).
+pub const CI_AUTO_INIT_SUCCESS: f64 = 0.5;
+
+/// The workflows whose summary misses [`ci_threshold`] or [`ci_success_gate`].
 #[must_use]
 pub fn ci_failures(summaries: &[Summary]) -> Vec<String> {
     let mut out = Vec::new();
@@ -333,6 +365,18 @@ pub fn ci_failures(summaries: &[Summary]) -> Vec<String> {
                     m.workflow, m.rot_mean
                 ));
             }
+        }
+    }
+    for m in summaries {
+        if let Some(min) = ci_success_gate(&m.workflow)
+            && (m.success.is_nan() || m.success < min)
+        {
+            out.push(format!(
+                "{}: success {:.1} % < CI gate {:.1} %",
+                m.workflow,
+                m.success * 100.0,
+                min * 100.0
+            ));
         }
     }
     if summaries.is_empty() {

@@ -11,7 +11,7 @@ use foramen_imaging::xray::{SpineDeformation, XrayOutput, XraySettings, expose, 
 use foramen_registration::pipeline::{PreparedImage, Schedule};
 use foramen_registration::preprocess::log_transform;
 use foramen_registration::se3;
-use foramen_registration::workflows::{self, VertebraSettings};
+use foramen_registration::workflows::{self, AutoInitSettings, VertebraSettings};
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -63,8 +63,16 @@ pub struct StudyConfig {
     pub run_device: bool,
     /// Run the spine workflows.
     pub run_spine: bool,
-    /// Only the single-view workflows (single device, rigid spine, vertebra-by-vertebra).
+    /// Only the single-view workflows (single device, rigid spine, vertebra-by-vertebra, and
+    /// the automatic initialisation).
     pub single_view_only: bool,
+    /// Run the spine workflows that start from the manual (landmark-like) initialisation.
+    pub manual_spine: bool,
+    /// The automatic initialisation's search (`None`: not run).
+    pub auto_init: Option<AutoInitSettings>,
+    /// Where the C-arm's set-up leaves the automatic initialisation's start: uniform in ±this
+    /// per reference-camera axis about the nominal pose (mm; y is the patient's long axis).
+    pub auto_offset_mm: [f64; 3],
 }
 
 impl Default for StudyConfig {
@@ -113,6 +121,9 @@ impl Default for StudyConfig {
             run_device: true,
             run_spine: true,
             single_view_only: false,
+            manual_spine: true,
+            auto_init: Some(AutoInitSettings::default()),
+            auto_offset_mm: [10.0, 30.0, 10.0],
         }
     }
 }
@@ -158,6 +169,9 @@ impl StudyConfig {
             ("init_trans_mm", self.init_trans_mm),
             ("config_rot_deg", self.config_rot_deg),
             ("config_trans_mm", self.config_trans_mm),
+            ("auto_offset_mm[0]", self.auto_offset_mm[0]),
+            ("auto_offset_mm[1]", self.auto_offset_mm[1]),
+            ("auto_offset_mm[2]", self.auto_offset_mm[2]),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return bad(what, v);
@@ -224,6 +238,11 @@ pub struct Setup {
     pub vertebrae: Vec<Pose<Carm, Ct>>,
     /// The initial estimate of the spine.
     pub spine_init: Pose<Carm, Ct>,
+    /// The mean of the vertebrae's centroids (CT frame).
+    pub spine_centre: Point<Ct>,
+    /// The automatic initialisation's start: the nominal AP set-up (the spine's centre at the
+    /// isocentre) moved by the C-arm's centring error.
+    pub spine_nominal: Pose<Carm, Ct>,
     /// The views `T_{Ck←C0}` (view 0 identity).
     pub views: Vec<Pose<CarmView, Carm>>,
     /// The device's true pose in configuration 0, `T_{C0←D0}`.
@@ -311,12 +330,22 @@ pub fn sample(anatomy: &Anatomy, config: &StudyConfig, study_seed: u64, index: u
         })
         .collect();
     let noise_seed = rng.random::<u64>();
+    // Drawn last, so the draws above are those of the study before it had this.
+    let a = config.auto_offset_mm;
+    let off = Vector3::new(
+        a[0] * (2.0 * rng.random::<f64>() - 1.0),
+        a[1] * (2.0 * rng.random::<f64>() - 1.0),
+        a[2] * (2.0 * rng.random::<f64>() - 1.0),
+    );
+    let spine_nominal = Pose::from_parts(iso.coords.coords + off - ap_rotation() * c, ap_rotation());
     Setup {
         index,
         seed,
         spine,
         vertebrae,
         spine_init,
+        spine_centre: Point::from(nalgebra::Point3::from(c)),
+        spine_nominal,
         views,
         device,
         configs,
@@ -538,11 +567,10 @@ fn device_error(truth: &Pose<Carm, Device>, est: &Pose<Carm, Device>) -> (f64, f
     (t, r / DEG)
 }
 
-/// The device workflows' rows and the C-arm views the multi-view registration recovered.
-pub type DeviceRows = (Vec<Row>, Vec<Pose<CarmView, Carm>>);
-
-/// The device workflows: single image, joint over the configurations (eq. 1), and multi-view
-/// (eq. 2). Returns the rows and the C-arm views the multi-view registration recovered.
+/// The device workflows: single image, joint over the configurations (eq. 1), multi-view
+/// (eq. 2) in the simulated views as the paper's Table I (initialised by the joint result), and
+/// the whole multi-view pipeline that recovers the views from the device itself
+/// (`multi_view_device_recovered`, and the recovered views' errors as `recovered_views`).
 ///
 /// # Errors
 /// [`StudyError::Registration`].
@@ -552,7 +580,7 @@ pub fn device_workflows(
     setup: &Setup,
     config: &StudyConfig,
     images: &Images,
-) -> Result<DeviceRows, StudyError> {
+) -> Result<Vec<Row>, StudyError> {
     let g = detector(config);
     let mut schedule = config.schedule.clone();
     schedule.step_mm = DEVICE_STEP_MM;
@@ -601,7 +629,7 @@ pub fn device_workflows(
     ));
 
     if config.single_view_only {
-        return Ok((rows, setup.views.clone()));
+        return Ok(rows);
     }
     let t = Instant::now();
     let joint = workflows::device(
@@ -614,17 +642,39 @@ pub fn device_workflows(
         setup.seed.wrapping_add(13),
     )
     .map_err(e("single_view_joint_device"))?;
+    let t_joint = t.elapsed().as_secs_f64();
     rows.push(summarise(
         "single_view_joint_device",
         setup,
         &[device_error(&setup.device, &joint.pose)],
         &init_err,
-        t.elapsed().as_secs_f64(),
+        t_joint,
         last_similarity(&joint.run),
     ));
 
     let t = Instant::now();
-    let multi = workflows::multi_view_device(
+    let multi = workflows::device_in_views(
+        &per_view,
+        &setup.views,
+        prepared,
+        &model.rotation_centre,
+        joint.pose,
+        &setup.configs,
+        &refine,
+        setup.seed.wrapping_add(19),
+    )
+    .map_err(e("multi_view_device"))?;
+    rows.push(summarise(
+        "multi_view_device",
+        setup,
+        &[device_error(&setup.device, &multi.pose)],
+        &init_err,
+        t_joint + t.elapsed().as_secs_f64(),
+        last_similarity(&multi.run),
+    ));
+
+    let t = Instant::now();
+    let recovered = workflows::multi_view_device(
         &per_view,
         prepared,
         &model.rotation_centre,
@@ -634,17 +684,35 @@ pub fn device_workflows(
         &refine,
         setup.seed.wrapping_add(17),
     )
-    .map_err(e("multi_view_device"))?;
-    let sim = multi.runs.last().map_or(f64::NAN, last_similarity);
+    .map_err(e("multi_view_device_recovered"))?;
+    let seconds = t.elapsed().as_secs_f64();
+    let sim = recovered.runs.last().map_or(f64::NAN, last_similarity);
     rows.push(summarise(
-        "multi_view_device",
+        "multi_view_device_recovered",
         setup,
-        &[device_error(&setup.device, &multi.device)],
+        &[device_error(&setup.device, &recovered.device)],
         &init_err,
-        t.elapsed().as_secs_f64(),
+        seconds,
         sim,
     ));
-    Ok((rows, multi.views))
+    let iso = setup.spine.transform_point(&setup.spine_centre);
+    let view_errs: Vec<(f64, f64)> = setup
+        .views
+        .iter()
+        .zip(&recovered.views)
+        .skip(1)
+        .map(|(truth, est)| view_error(truth, est, &iso))
+        .collect();
+    rows.push(summarise("recovered_views", setup, &view_errs, &[], seconds, sim));
+    Ok(rows)
+}
+
+/// The error of a recovered view `T_{Ck←C0}`: how far it maps a point of interest (the spine's
+/// centre) from where the true view does (mm), and its rotation error (deg).
+fn view_error(truth: &Pose<CarmView, Carm>, est: &Pose<CarmView, Carm>, at: &Point<Carm>) -> (f64, f64) {
+    let d = truth.transform_point(at).coords.coords - est.transform_point(at).coords.coords;
+    let (r, _) = se3::magnitude(&Pose::<Carm, Carm>::from_isometry(*(truth.inverse() * *est).isometry()));
+    (d.norm(), r / DEG)
 }
 
 /// Runs the spine workflows of one trial: single-view rigid and vertebra-by-vertebra, and (with
@@ -688,7 +756,36 @@ pub fn spine_workflows(
         ("single_view_rigid_spine", "single_view_vertebra", &single),
         ("multi_view_rigid_spine", "multi_view_vertebra", &multi),
     ];
-    let n = if config.single_view_only { 1 } else { 2 };
+    if let Some(auto) = &config.auto_init {
+        let t0 = Instant::now();
+        let name = "auto_init_rigid_spine";
+        let r = workflows::automatic_rigid_spine(
+            &single,
+            &verts,
+            Some(&anatomy.prepared_background),
+            setup.spine_nominal,
+            auto,
+            &config.rigid_spine,
+            setup.seed.wrapping_add(23),
+        )
+        .map_err(err(name))?;
+        let est = vec![r.registered.pose; verts.len()];
+        let start = vec![setup.spine_nominal; verts.len()];
+        tracing::debug!(trial = setup.index, start = r.start, costs = ?r.start_costs, "automatic initialisation");
+        rows.push(summarise(
+            name,
+            setup,
+            &vertebra_errors(anatomy, &setup.vertebrae, &est),
+            &vertebra_errors(anatomy, &setup.vertebrae, &start),
+            t0.elapsed().as_secs_f64(),
+            last_similarity(&r.registered.run),
+        ));
+    }
+    let n = match (config.manual_spine, config.single_view_only) {
+        (false, _) => 0,
+        (true, true) => 1,
+        (true, false) => 2,
+    };
     for (name_rigid, name_vbv, imgs) in cases.into_iter().take(n) {
         let t0 = Instant::now();
         let context = &anatomy.prepared_background;
@@ -734,8 +831,10 @@ pub fn spine_workflows(
     Ok(rows)
 }
 
-/// Runs every workflow of one trial: the device workflows first (the multi-view spine
-/// workflows use the views the multi-view device registration recovered), then the spine.
+/// Runs every workflow of one trial: the device workflows, then the spine's. The multi-view
+/// workflows of Table I run in the simulated views (the paper's study); the views the device
+/// recovers are scored on their own (`recovered_views`), and `foramen register` runs the whole
+/// pipeline on recovered views.
 ///
 /// # Errors
 /// [`StudyError::Registration`].
@@ -749,13 +848,13 @@ pub fn run_trial(
 ) -> Result<Vec<Row>, StudyError> {
     let setup = sample(anatomy, config, study_seed, index);
     let images = simulate(anatomy, prepared, &setup, config);
-    let (mut rows, views) = if config.run_device {
+    let mut rows = if config.run_device {
         device_workflows(model, prepared, &setup, config, &images)?
     } else {
-        (Vec::new(), setup.views.clone())
+        Vec::new()
     };
     if config.run_spine {
-        rows.extend(spine_workflows(anatomy, &setup, config, &images, &views)?);
+        rows.extend(spine_workflows(anatomy, &setup, config, &images, &setup.views)?);
     }
     Ok(rows)
 }

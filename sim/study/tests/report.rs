@@ -72,3 +72,26 @@ fn summaries_and_thresholds() {
     assert!(f.iter().any(|x| x.contains("success")), "{f:?}");
     assert!(report::table(&s).contains("0.8 ± 0.3"));
 }
+
+#[test]
+fn the_automatic_initialisation_counts_its_capture_and_ci_gates_its_rate() {
+    // Mean translation within 5 mm counts, whatever the rotation (the simulated deformation).
+    let rows: Vec<Row> = [1.0, 4.9, 5.1, 30.0]
+        .iter()
+        .enumerate()
+        .map(|(i, t)| row("auto_init_rigid_spine", i, *t, 5.0))
+        .collect();
+    assert!(report::succeeded(&rows[1]) && !report::succeeded(&rows[2]));
+    let s = summarise(&rows);
+    assert!((s[0].success - 0.5).abs() < 1e-12);
+    assert!(report::ci_failures(&s).is_empty(), "{:?}", report::ci_failures(&s));
+    let s = summarise(&rows[1..]);
+    let f = report::ci_failures(&s);
+    assert!(
+        f.len() == 1 && f[0].contains("auto_init_rigid_spine: success 33.3 %"),
+        "{f:?}"
+    );
+    // Elsewhere a success is every object within 2 mm and 2°.
+    assert!(!report::succeeded(&row("single_view_vertebra", 0, 1.9, 1.0)));
+    assert!(report::succeeded(&row("single_view_vertebra", 0, 1.3, 1.3)));
+}
