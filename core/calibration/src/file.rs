@@ -2,8 +2,12 @@
 //! transforms, their residual summaries and where they came from.
 //!
 //! Poses are written as `{"translation": [x, y, z], "rotation_wxyz": [w, x, y, z]}` (mm) and
-//! points as `[x, y, z]` (mm, device frame), all with serde_json's shortest round-trip decimal
-//! form, so a file written and read back is bit-identical. [`Calibration::from_json`] checks,
+//! points as `[x, y, z]` (mm, device frame), in serde_json's shortest round-trip decimal form.
+//! A file written and read back agrees to within a few ulps, not bit for bit: the workspace's
+//! serde_json parses floats with its fast (not correctly rounded) parser — its
+//! `float_roundtrip` feature is off, and enabling it here would change every crate's parsing
+//! through feature unification — and loading renormalises each quaternion exactly.
+//! [`Calibration::from_json`] checks,
 //! in this order, and names the field and the values on failure:
 //!
 //! 1. the text is JSON with a `version` this build reads ([`CALIBRATION_VERSION`]), before any

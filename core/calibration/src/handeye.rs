@@ -915,3 +915,81 @@ pub fn calibrate<W1: Frame, H: Frame, W2: Frame, E: Frame>(
         axis_spread: p.spread,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use foramen_geometry::{DeviceMarker, Flange, RobotBase, Tracker};
+    use nalgebra::Unit;
+
+    fn rot(axis: Vector3<f64>, deg: f64) -> UnitQuaternion<f64> {
+        UnitQuaternion::from_axis_angle(&Unit::new_normalize(axis), deg.to_radians())
+    }
+
+    /// Stations where motion (0, 1) turns 179.99° in A but, with a 0.02° error on B about the
+    /// same axis, 180.01° in B: the `w ≥ 0` convention then gives the two sides opposite signs.
+    fn straddling() -> (Isometry3<f64>, Problem) {
+        let x = Isometry3::from_parts(
+            Translation3::new(40.0, -70.0, 25.0),
+            rot(Vector3::new(0.3, -0.5, 1.0), 63.0),
+        );
+        let y = Isometry3::from_parts(
+            Translation3::new(900.0, 300.0, -1500.0),
+            rot(Vector3::new(1.0, 0.2, 0.1), 140.0),
+        );
+        let u = Vector3::new(0.2, 1.0, -0.3);
+        let a_rots = [
+            (Vector3::x(), 0.0),
+            (u, 179.99),
+            (Vector3::z(), 50.0),
+            (Vector3::new(1.0, 1.0, 0.0), -40.0),
+            (Vector3::new(0.0, 1.0, 1.0), 30.0),
+            (Vector3::new(1.0, -1.0, 2.0), 25.0),
+        ];
+        let a: Vec<Pose<RobotBase, Flange>> = a_rots
+            .iter()
+            .enumerate()
+            .map(|(i, (axis, deg))| {
+                Pose::from_parts(Vector3::new(25.0 * i as f64, 10.0, -9.0 * i as f64), rot(*axis, *deg))
+            })
+            .collect();
+        let b: Vec<Pose<Tracker, DeviceMarker>> = a
+            .iter()
+            .enumerate()
+            .map(|(i, ai)| {
+                let exact = y.inverse() * ai.isometry() * x;
+                let err = if i == 1 {
+                    rot(x.rotation.inverse() * u, 0.02)
+                } else {
+                    UnitQuaternion::identity()
+                };
+                Pose::from_isometry(exact * Isometry3::from_parts(Translation3::identity(), err))
+            })
+            .collect();
+        let p = Problem::new(&a, &b, &HandEyeSettings::default()).unwrap();
+        (x, p)
+    }
+
+    #[test]
+    fn a_motion_straddling_a_half_turn_is_sign_corrected() {
+        let (x, p) = straddling();
+        let m = p.motions.iter().find(|m| m.pair == (0, 1)).unwrap();
+        let (a, _) = dual_quaternion(&m.a, false);
+        let (b, _) = dual_quaternion(&m.b, false);
+        // The premise: with w ≥ 0 on both sides, the vector parts disagree.
+        assert!(a.imag().dot(&(x.rotation * b.imag())) < 0.0);
+        let all: Vec<&Motion> = p.motions.iter().collect();
+        let naive = daniilidis_solve(&all, &vec![false; all.len()], 100.0).unwrap();
+        let fixed = daniilidis_x(&p, 100.0).unwrap();
+        let err = |e: &Isometry3<f64>| rotation_angle(&(e.rotation.inverse() * x.rotation)).to_degrees();
+        // Measured (`cargo test -p foramen-calibration --lib straddling`): naive 16.9°,
+        // corrected 0.0025° (the 0.02° error on one station).
+        assert!(err(&fixed) < 0.02, "corrected {}", err(&fixed));
+        assert!(
+            err(&naive) > 10.0 * err(&fixed),
+            "naive {} corrected {}",
+            err(&naive),
+            err(&fixed)
+        );
+    }
+}
