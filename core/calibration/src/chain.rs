@@ -98,3 +98,30 @@ pub fn carm_from_device_via_tracker(
 ) -> Pose<Carm, Device> {
     tracker_from_carm.inverse() * *tracker_from_marker * *marker_from_device
 }
+
+/// One hand-eye station of the device calibration: the device pose from PnP and the tracked
+/// marker pose, taken together.
+pub type Station = (Pose<Carm, Device>, Pose<Tracker, DeviceMarker>);
+
+/// The eq. 6 check over stations `(T^{Carm}_D from PnP, T^{Tracker}_{DF})`: for each station
+/// `i ≥ 1`, the distance (mm) between `tip` carried through the chain from station 0
+/// ([`predict_carm_from_device`]) and `tip` through station `i`'s PnP pose. Station 0 is the
+/// reference (its distance is 0 by construction) and is left out; fewer than two stations give
+/// an empty list.
+#[must_use]
+pub fn eq6_tip_errors(
+    stations: &[Station],
+    marker_from_device: &Pose<DeviceMarker, Device>,
+    tip: &Point<Device>,
+) -> Vec<f64> {
+    let Some((carm0, tracker0)) = stations.first() else {
+        return Vec::new();
+    };
+    stations[1..]
+        .iter()
+        .map(|(carm, tracker)| {
+            let predicted = predict_carm_from_device(carm0, tracker0, tracker, marker_from_device);
+            predicted.transform_point(tip).distance(&carm.transform_point(tip))
+        })
+        .collect()
+}

@@ -3,6 +3,8 @@
 //! the needle calibration (eq. 5), the typed chain of frames with its versioned calibration
 //! file, and a seeded simulated calibration that reports the paper's eq. 6 check.
 //!
+//! * [`bb`]: the device pose from BB observations (the hook for a BB detector), by the
+//!   existing PnP;
 //! * [`handeye`]: `AX = XB` / `AX = YB` — Park–Martin, Daniilidis' dual quaternions and a
 //!   joint Levenberg–Marquardt refinement, with degenerate input rejected;
 //! * [`needle`]: the needle tip and base in `D` from K ≥ 6 images (ray triangulation, then
@@ -18,6 +20,7 @@
 // The small dense solvers index several parallel arrays; `for j in k..N` reads best.
 #![allow(clippy::needless_range_loop)]
 
+pub mod bb;
 pub mod chain;
 pub mod file;
 pub mod handeye;
@@ -25,6 +28,7 @@ mod linalg;
 pub mod needle;
 pub mod simulate;
 
+pub use bb::{BbObservation, BbPnpSettings};
 pub use file::{Calibration, CalibrationBounds, CalibrationFileError};
 pub use handeye::{HandEyeCalibration, HandEyeError, HandEyeSettings, MotionPairs, RefineMode};
 pub use needle::{NeedleCalibration, NeedleError, NeedleObservation, NeedleSettings};

@@ -19,7 +19,7 @@
 //!    RMS [`SimulationSettings::tracker_translation_rms_mm`] /
 //!    [`SimulationSettings::tracker_rotation_rms_deg`] (isotropic Gaussians, σ = RMS/√3 per
 //!    axis), the flange pose likewise with the robot's repeatability, and the device pose by
-//!    [`solve_pnp`] on the BB centres projected with the [`CarmGeometry`] plus Gaussian pixel
+//!    [`device_pose_from_bbs`] (the existing PnP) on the BB centres projected with the [`CarmGeometry`] plus Gaussian pixel
 //!    noise of σ = [`SimulationSettings::bb_noise_px`] per axis.
 //! 3. **Needle images** ([`SimulationSettings::needle_images`]): new device poses drawn the same
 //!    way, PnP as above, and the true tip and base projected with σ =
@@ -42,13 +42,13 @@ use core::fmt;
 use foramen_geometry::{Carm, Device, DeviceMarker, Flange, Point, Pose, RobotBase, Tracker};
 use foramen_imaging::CarmGeometry;
 use foramen_imaging::device::DeviceDesign;
-use foramen_registration::pnp::{self, PnpError};
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
+use crate::bb::{BbError, BbObservation, BbPnpSettings, device_pose_from_bbs};
 use crate::chain;
 use crate::file::{
     CALIBRATION_VERSION, Calibration, CalibrationResiduals, HandEyeResidualSummary, NeedlePoints,
@@ -147,9 +147,9 @@ pub enum SimulationError {
         what: &'static str,
         /// Its index.
         index: usize,
-        /// The PnP error.
+        /// The BB/PnP error.
         #[source]
-        source: PnpError,
+        source: BbError,
     },
     /// A hand-eye calibration failed.
     #[error("{which} hand-eye calibration: {source}")]
@@ -470,12 +470,17 @@ fn pnp_pose(
     what: &'static str,
     index: usize,
 ) -> Result<(Pose<Carm, Device>, f64), SimulationError> {
-    let pixels: Vec<[f64; 2]> = scene
+    let observations: Vec<BbObservation> = scene
         .bbs
         .iter()
-        .map(|b| project_noisy(&s.camera, &truth.transform_point(b), s.bb_noise_px, rng))
+        .enumerate()
+        .map(|(k, b)| BbObservation {
+            centre_px: project_noisy(&s.camera, &truth.transform_point(b), s.bb_noise_px, rng),
+            bb_index: Some(k),
+            confidence: 1.0,
+        })
         .collect();
-    let r = pnp::solve_pnp(&s.camera, &scene.bbs, &pixels, &pnp::RefineSettings::default())
+    let r = device_pose_from_bbs(&s.camera, &scene.bbs, &observations, &BbPnpSettings::default())
         .map_err(|source| SimulationError::Pnp { what, index, source })?;
     Ok((r.pose, r.rms_px))
 }
@@ -578,15 +583,10 @@ pub fn run(settings: &SimulationSettings) -> Result<SimulationReport, Simulation
 
     // 5. Checks.
     let tip_cal = needle.tip.position;
+    let stations: Vec<chain::Station> = pnp_poses.iter().copied().zip(marker_meas.iter().copied()).collect();
     let solver = |d: &HandEyeEstimate<Tracker, DeviceMarker, Carm, Device>,
                   r: &HandEyeEstimate<RobotBase, Flange, Tracker, DeviceMarker>| {
-        let errors: Vec<f64> = (1..n)
-            .map(|i| {
-                let cali = chain::predict_carm_from_device(&pnp_poses[0], &marker_meas[0], &marker_meas[i], &d.x);
-                cali.transform_point(&tip_cal)
-                    .distance(&pnp_poses[i].transform_point(&tip_cal))
-            })
-            .collect();
+        let errors = chain::eq6_tip_errors(&stations, &d.x, &tip_cal);
         let via_y: Vec<Pose<Carm, Device>> = (0..n)
             .map(|i| chain::carm_from_device_via_tracker(&d.y, &marker_meas[i], &d.x))
             .collect();
