@@ -19,10 +19,11 @@
 
 use std::path::{Path, PathBuf};
 
-use foramen_geometry::{Device, DeviceMarker, Flange, Point, Pose, PoseError, RawPose};
+use foramen_geometry::{Carm, Device, DeviceMarker, Flange, Point, Pose, PoseError, RawPose, RobotBase, Tracker};
 use serde::{Deserialize, Serialize};
 
-use crate::handeye::ResidualSummary;
+use crate::handeye::{HandEyeCalibration, ResidualSummary};
+use crate::needle::{NeedleCalibration, PointEstimate};
 
 /// The calibration file format version this build writes and reads.
 pub const CALIBRATION_VERSION: u32 = 1;
@@ -249,7 +250,66 @@ pub enum CalibrationFileError {
 /// One residual check: the field, its value, and its bound with the bound's name (if bounded).
 type Check = (String, f64, Option<(f64, &'static str)>);
 
+fn needle_summary(p: &PointEstimate) -> NeedleResidualSummary {
+    NeedleResidualSummary {
+        count: p.residuals_mm.len(),
+        mean_mm: p.mean_mm,
+        std_mm: p.std_mm,
+        max_mm: p.max_mm,
+        mean_px: p.mean_px,
+    }
+}
+
 impl Calibration {
+    /// Assembles a calibration from the three calibrations' results, keeping each hand-eye's
+    /// [`HandEyeCalibration::best`] estimate: `device_from_marker` is the inverse of the device
+    /// calibration's `X = T^{DF}_D`, `flange_from_marker` the robot calibration's `X`.
+    /// `tip_errors` are the eq. 6 distances of the kept device estimate
+    /// ([`crate::chain::eq6_tip_errors`]), where they were computed.
+    #[must_use]
+    pub fn from_results(
+        needle: &NeedleCalibration,
+        device: &HandEyeCalibration<Tracker, DeviceMarker, Carm, Device>,
+        robot: &HandEyeCalibration<RobotBase, Flange, Tracker, DeviceMarker>,
+        tip_errors: Option<&[f64]>,
+        provenance: Provenance,
+    ) -> Self {
+        let d = device.best();
+        let r = robot.best();
+        let tip_error = tip_errors.map(|e| {
+            let s = crate::linalg::stats(e);
+            TipErrorSummary {
+                count: e.len(),
+                mean_mm: s.mean,
+                std_mm: s.std,
+                max_mm: s.max,
+            }
+        });
+        Self {
+            version: CALIBRATION_VERSION,
+            needle: NeedlePoints {
+                tip: needle.tip.position,
+                base: needle.base.position,
+            },
+            device_from_marker: d.x.inverse(),
+            flange_from_marker: r.x,
+            residuals: CalibrationResiduals {
+                needle_tip: needle_summary(&needle.tip),
+                needle_base: needle_summary(&needle.base),
+                device_hand_eye: HandEyeResidualSummary {
+                    motions: d.motion_residuals.summary,
+                    poses: d.pose_residuals.summary,
+                },
+                robot_hand_eye: HandEyeResidualSummary {
+                    motions: r.motion_residuals.summary,
+                    poses: r.pose_residuals.summary,
+                },
+                tip_error,
+            },
+            provenance,
+        }
+    }
+
     /// The JSON text (pretty-printed).
     #[must_use]
     pub fn to_json(&self) -> String {

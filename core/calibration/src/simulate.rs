@@ -50,13 +50,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::bb::{BbError, BbObservation, BbPnpSettings, device_pose_from_bbs};
 use crate::chain;
-use crate::file::{
-    CALIBRATION_VERSION, Calibration, CalibrationResiduals, HandEyeResidualSummary, NeedlePoints,
-    NeedleResidualSummary, Provenance, TipErrorSummary,
-};
-use crate::handeye::{self, HandEyeCalibration, HandEyeError, HandEyeEstimate, HandEyeSettings};
+use crate::file::{Calibration, Provenance};
+use crate::handeye::{self, HandEyeError, HandEyeEstimate, HandEyeSettings};
 use crate::linalg::{quaternion_from_rotation_vector, stats};
-use crate::needle::{NeedleCalibration, NeedleError, NeedleObservation, NeedleSettings, calibrate_needle};
+use crate::needle::{NeedleError, NeedleObservation, NeedleSettings, calibrate_needle};
 
 /// How many times a device pose is redrawn before the simulation gives up on visibility.
 const MAX_POSE_DRAWS: usize = 1000;
@@ -622,7 +619,21 @@ pub fn run(settings: &SimulationSettings) -> Result<SimulationReport, Simulation
         (Some(d), Some(r)) => Some(solver(d, r)),
         _ => None,
     };
-    let calibration = build_calibration(s, &needle, &device, &robot, refined.as_ref().unwrap_or(&daniilidis));
+    // The eq. 6 errors of the estimate the calibration keeps (the refined one, else Daniilidis').
+    let kept_tip_errors = chain::eq6_tip_errors(&stations, &device.best().x, &tip_cal);
+    let calibration = Calibration::from_results(
+        &needle,
+        &device,
+        &robot,
+        Some(&kept_tip_errors),
+        Provenance {
+            date: s.date.clone(),
+            data_source: "simulation".to_string(),
+            seeds: vec![s.seed],
+            software: format!("foramen-calibration {}", env!("CARGO_PKG_VERSION")),
+            notes: "foramen_calibration::simulate::run".to_string(),
+        },
+    );
     let chain_errors: Vec<f64> = (0..n)
         .map(|i| {
             let predicted = chain::tip_in_robot_base(&flange_meas[i], &calibration);
@@ -652,59 +663,4 @@ pub fn run(settings: &SimulationSettings) -> Result<SimulationReport, Simulation
         robot_chain_tip_error_mm: MeanStd::of(&chain_errors),
         calibration,
     })
-}
-
-fn needle_summary(p: &crate::needle::PointEstimate) -> NeedleResidualSummary {
-    NeedleResidualSummary {
-        count: p.residuals_mm.len(),
-        mean_mm: p.mean_mm,
-        std_mm: p.std_mm,
-        max_mm: p.max_mm,
-        mean_px: p.mean_px,
-    }
-}
-
-fn build_calibration(
-    s: &SimulationSettings,
-    needle: &NeedleCalibration,
-    device: &HandEyeCalibration<Tracker, DeviceMarker, Carm, Device>,
-    robot: &HandEyeCalibration<RobotBase, Flange, Tracker, DeviceMarker>,
-    best: &SolverReport,
-) -> Calibration {
-    let d = device.best();
-    let r = robot.best();
-    Calibration {
-        version: CALIBRATION_VERSION,
-        needle: NeedlePoints {
-            tip: needle.tip.position,
-            base: needle.base.position,
-        },
-        device_from_marker: d.x.inverse(),
-        flange_from_marker: r.x,
-        residuals: CalibrationResiduals {
-            needle_tip: needle_summary(&needle.tip),
-            needle_base: needle_summary(&needle.base),
-            device_hand_eye: HandEyeResidualSummary {
-                motions: d.motion_residuals.summary,
-                poses: d.pose_residuals.summary,
-            },
-            robot_hand_eye: HandEyeResidualSummary {
-                motions: r.motion_residuals.summary,
-                poses: r.pose_residuals.summary,
-            },
-            tip_error: Some(TipErrorSummary {
-                count: s.configurations - 1,
-                mean_mm: best.tip_error_mm.mean,
-                std_mm: best.tip_error_mm.std,
-                max_mm: best.tip_error_mm.max,
-            }),
-        },
-        provenance: Provenance {
-            date: s.date.clone(),
-            data_source: "simulation".to_string(),
-            seeds: vec![s.seed],
-            software: format!("foramen-calibration {}", env!("CARGO_PKG_VERSION")),
-            notes: "foramen_calibration::simulate::run".to_string(),
-        },
-    }
 }
