@@ -11,7 +11,7 @@
 //!   reprojection refinement);
 //! * [`chain`]: the calibrated chain as typed poses (needle tip in the robot base, in the
 //!   C-arm, the eq. 6 prediction);
-//! * [`file`]: [`file::Calibration`], its JSON form and the checks on loading;
+//! * [`file`](mod@file): [`file::Calibration`], its JSON form and the checks on loading;
 //! * [`simulate`]: a simulated calibration with realistic tracker, robot and BB noise, using
 //!   the existing PnP (`foramen_registration::pnp`).
 #![forbid(unsafe_code)]
