@@ -12,7 +12,7 @@ use foramen_imaging::xray_io::{PngScale, write_png};
 use foramen_study::StudyError;
 use foramen_study::anatomy::{Anatomy, default_ct_dir};
 use foramen_study::report::{self, Summary};
-use foramen_study::trial::{Row, StudyConfig, run_trial};
+use foramen_study::trial::{Row, StudyConfig, Workflows, run_trial};
 use indicatif::{ProgressBar, ProgressStyle};
 
 /// Arguments of `foramen study`.
@@ -54,10 +54,11 @@ pub struct StudyArgs {
     /// runs: 384² images, two device configurations, smaller searches).
     #[arg(long, default_value = "full")]
     preset: String,
-    /// Which workflows: `all`, `device`, `spine`, `single` (the single-view device, rigid spine
-    /// and vertebra-by-vertebra workflows only), or `auto` (the automatic initialisation of the
-    /// spine alone). The multi-view workflows of Table I run in the simulated C-arm views;
-    /// `multi_view_device_recovered` and `recovered_views` score the views the device recovers.
+    /// Which workflows, a comma-separated list of groups: `all`; `single` (single-view device,
+    /// rigid spine, vertebra-by-vertebra); `multi` (joint device and the multi-view device and
+    /// spine workflows of Table I, in the simulated C-arm views); `device`; `spine`; `auto` (the
+    /// automatic initialisation); `recovered` (the views recovered from the device, and the
+    /// device registered in them).
     #[arg(long, default_value = "all")]
     workflows: String,
     /// The trial `--export` writes.
@@ -258,25 +259,7 @@ fn run(args: &StudyArgs) -> Result<ExitCode, StudyError> {
         config.detector_scale = s;
     }
     config.validate()?;
-    match args.workflows.as_str() {
-        "all" => {}
-        "device" => config.run_spine = false,
-        "spine" => config.run_device = false,
-        "single" => {
-            config.single_view_only = true;
-            config.auto_init = None;
-        }
-        "auto" => {
-            config.run_device = false;
-            config.single_view_only = true;
-            config.manual_spine = false;
-        }
-        w => {
-            return Err(StudyError::Settings(format!(
-                "--workflows {w:?}: expected all, device, spine, single or auto"
-            )));
-        }
-    }
+    config.workflows = Workflows::parse(&args.workflows).map_err(StudyError::Settings)?;
     let dir = args.ct.clone().unwrap_or_else(default_ct_dir);
     let t0 = Instant::now();
     let anatomy = Anatomy::load(&dir, &[])?;

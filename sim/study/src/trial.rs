@@ -22,6 +22,100 @@ use crate::anatomy::Anatomy;
 
 const DEG: f64 = core::f64::consts::PI / 180.0;
 
+/// Which of the study's workflows run (`foramen study --workflows`).
+#[derive(Copy, Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[allow(clippy::struct_excessive_bools)]
+pub struct Workflows {
+    /// `single_view_device`.
+    pub single_device: bool,
+    /// `single_view_joint_device` (eq. 1).
+    pub joint_device: bool,
+    /// `multi_view_device` (eq. 2 in the simulated views; runs the joint registration first).
+    pub multi_device: bool,
+    /// `multi_view_device_recovered` and `recovered_views` (the views recovered from the device).
+    pub recovered: bool,
+    /// `single_view_rigid_spine` and `single_view_vertebra`.
+    pub single_spine: bool,
+    /// `multi_view_rigid_spine` and `multi_view_vertebra`.
+    pub multi_spine: bool,
+    /// `auto_init_rigid_spine` (no manual initialisation).
+    pub auto_init: bool,
+}
+
+impl Workflows {
+    /// Every workflow.
+    pub const ALL: Self = Self {
+        single_device: true,
+        joint_device: true,
+        multi_device: true,
+        recovered: true,
+        single_spine: true,
+        multi_spine: true,
+        auto_init: true,
+    };
+    /// None.
+    pub const NONE: Self = Self {
+        single_device: false,
+        joint_device: false,
+        multi_device: false,
+        recovered: false,
+        single_spine: false,
+        multi_spine: false,
+        auto_init: false,
+    };
+
+    /// Parses a comma-separated list of groups: `all`, `single` (single-view device and
+    /// spine), `multi` (joint device, multi-view device and spine), `device`, `spine`, `auto`,
+    /// `recovered`.
+    ///
+    /// # Errors
+    /// A message naming the unknown group.
+    pub fn parse(list: &str) -> Result<Self, String> {
+        let mut w = Self::NONE;
+        for g in list.split(',').map(str::trim) {
+            match g {
+                "all" => w = Self::ALL,
+                "single" => {
+                    w.single_device = true;
+                    w.single_spine = true;
+                }
+                "multi" => {
+                    w.joint_device = true;
+                    w.multi_device = true;
+                    w.multi_spine = true;
+                }
+                "device" => {
+                    w.single_device = true;
+                    w.joint_device = true;
+                    w.multi_device = true;
+                    w.recovered = true;
+                }
+                "spine" => {
+                    w.single_spine = true;
+                    w.multi_spine = true;
+                }
+                "auto" => w.auto_init = true,
+                "recovered" => w.recovered = true,
+                other => {
+                    return Err(format!(
+                        "--workflows {list:?}: unknown group {other:?}; expected a comma-separated list of \
+                         all, single, multi, device, spine, auto, recovered"
+                    ));
+                }
+            }
+        }
+        Ok(w)
+    }
+
+    fn any_device(self) -> bool {
+        self.single_device || self.joint_device || self.multi_device || self.recovered
+    }
+
+    fn any_spine(self) -> bool {
+        self.single_spine || self.multi_spine || self.auto_init
+    }
+}
+
 /// The study's settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct StudyConfig {
@@ -59,17 +153,10 @@ pub struct StudyConfig {
     pub device_height_mm: f64,
     /// Registration schedule of the multi-view device refinement (eq. 2).
     pub device_refine: Schedule,
-    /// Run the device workflows (otherwise the multi-view spine workflows use the true views).
-    pub run_device: bool,
-    /// Run the spine workflows.
-    pub run_spine: bool,
-    /// Only the single-view workflows (single device, rigid spine, vertebra-by-vertebra, and
-    /// the automatic initialisation).
-    pub single_view_only: bool,
-    /// Run the spine workflows that start from the manual (landmark-like) initialisation.
-    pub manual_spine: bool,
-    /// The automatic initialisation's search (`None`: not run).
-    pub auto_init: Option<AutoInitSettings>,
+    /// Which workflows run.
+    pub workflows: Workflows,
+    /// The automatic initialisation's search.
+    pub auto_init: AutoInitSettings,
     /// Where the C-arm's set-up leaves the automatic initialisation's start: uniform in ±this
     /// per reference-camera axis about the nominal pose (mm; y is the patient's long axis).
     pub auto_offset_mm: [f64; 3],
@@ -118,11 +205,8 @@ impl Default for StudyConfig {
                 s.levels.remove(0);
                 s
             },
-            run_device: true,
-            run_spine: true,
-            single_view_only: false,
-            manual_spine: true,
-            auto_init: Some(AutoInitSettings::default()),
+            workflows: Workflows::ALL,
+            auto_init: AutoInitSettings::default(),
             auto_offset_mm: [10.0, 30.0, 10.0],
         }
     }
@@ -608,71 +692,76 @@ pub fn device_workflows(
     let init_err = vec![device_error(&setup.device, &init0)];
     let mut rows = Vec::new();
 
-    let t = Instant::now();
-    let single = workflows::device(
-        &per_view[0][..1],
-        prepared,
-        &model.rotation_centre,
-        init0,
-        &setup.configs[..1],
-        &schedule,
-        setup.seed.wrapping_add(11),
-    )
-    .map_err(e("single_view_device"))?;
-    rows.push(summarise(
-        "single_view_device",
-        setup,
-        &[device_error(&setup.device, &single.pose)],
-        &init_err,
-        t.elapsed().as_secs_f64(),
-        last_similarity(&single.run),
-    ));
+    let w = config.workflows;
+    if w.single_device {
+        let t = Instant::now();
+        let single = workflows::device(
+            &per_view[0][..1],
+            prepared,
+            &model.rotation_centre,
+            init0,
+            &setup.configs[..1],
+            &schedule,
+            setup.seed.wrapping_add(11),
+        )
+        .map_err(e("single_view_device"))?;
+        rows.push(summarise(
+            "single_view_device",
+            setup,
+            &[device_error(&setup.device, &single.pose)],
+            &init_err,
+            t.elapsed().as_secs_f64(),
+            last_similarity(&single.run),
+        ));
+    }
+    if w.joint_device || w.multi_device {
+        let t = Instant::now();
+        let joint = workflows::device(
+            &per_view[0],
+            prepared,
+            &model.rotation_centre,
+            init0,
+            &setup.configs,
+            &schedule,
+            setup.seed.wrapping_add(13),
+        )
+        .map_err(e("single_view_joint_device"))?;
+        let t_joint = t.elapsed().as_secs_f64();
+        rows.push(summarise(
+            "single_view_joint_device",
+            setup,
+            &[device_error(&setup.device, &joint.pose)],
+            &init_err,
+            t_joint,
+            last_similarity(&joint.run),
+        ));
 
-    if config.single_view_only {
+        if w.multi_device {
+            let t = Instant::now();
+            let multi = workflows::device_in_views(
+                &per_view,
+                &setup.views,
+                prepared,
+                &model.rotation_centre,
+                joint.pose,
+                &setup.configs,
+                &refine,
+                setup.seed.wrapping_add(19),
+            )
+            .map_err(e("multi_view_device"))?;
+            rows.push(summarise(
+                "multi_view_device",
+                setup,
+                &[device_error(&setup.device, &multi.pose)],
+                &init_err,
+                t_joint + t.elapsed().as_secs_f64(),
+                last_similarity(&multi.run),
+            ));
+        }
+    }
+    if !w.recovered {
         return Ok(rows);
     }
-    let t = Instant::now();
-    let joint = workflows::device(
-        &per_view[0],
-        prepared,
-        &model.rotation_centre,
-        init0,
-        &setup.configs,
-        &schedule,
-        setup.seed.wrapping_add(13),
-    )
-    .map_err(e("single_view_joint_device"))?;
-    let t_joint = t.elapsed().as_secs_f64();
-    rows.push(summarise(
-        "single_view_joint_device",
-        setup,
-        &[device_error(&setup.device, &joint.pose)],
-        &init_err,
-        t_joint,
-        last_similarity(&joint.run),
-    ));
-
-    let t = Instant::now();
-    let multi = workflows::device_in_views(
-        &per_view,
-        &setup.views,
-        prepared,
-        &model.rotation_centre,
-        joint.pose,
-        &setup.configs,
-        &refine,
-        setup.seed.wrapping_add(19),
-    )
-    .map_err(e("multi_view_device"))?;
-    rows.push(summarise(
-        "multi_view_device",
-        setup,
-        &[device_error(&setup.device, &multi.pose)],
-        &init_err,
-        t_joint + t.elapsed().as_secs_f64(),
-        last_similarity(&multi.run),
-    ));
-
     let t = Instant::now();
     let recovered = workflows::multi_view_device(
         &per_view,
@@ -756,7 +845,8 @@ pub fn spine_workflows(
         ("single_view_rigid_spine", "single_view_vertebra", &single),
         ("multi_view_rigid_spine", "multi_view_vertebra", &multi),
     ];
-    if let Some(auto) = &config.auto_init {
+    if config.workflows.auto_init {
+        let auto = &config.auto_init;
         let t0 = Instant::now();
         let name = "auto_init_rigid_spine";
         let r = workflows::automatic_rigid_spine(
@@ -781,12 +871,8 @@ pub fn spine_workflows(
             last_similarity(&r.registered.run),
         ));
     }
-    let n = match (config.manual_spine, config.single_view_only) {
-        (false, _) => 0,
-        (true, true) => 1,
-        (true, false) => 2,
-    };
-    for (name_rigid, name_vbv, imgs) in cases.into_iter().take(n) {
+    let wanted = [config.workflows.single_spine, config.workflows.multi_spine];
+    for ((name_rigid, name_vbv, imgs), _) in cases.into_iter().zip(wanted).filter(|(_, on)| *on) {
         let t0 = Instant::now();
         let context = &anatomy.prepared_background;
         let rigid = workflows::rigid_spine(
@@ -848,12 +934,12 @@ pub fn run_trial(
 ) -> Result<Vec<Row>, StudyError> {
     let setup = sample(anatomy, config, study_seed, index);
     let images = simulate(anatomy, prepared, &setup, config);
-    let mut rows = if config.run_device {
+    let mut rows = if config.workflows.any_device() {
         device_workflows(model, prepared, &setup, config, &images)?
     } else {
         Vec::new()
     };
-    if config.run_spine {
+    if config.workflows.any_spine() {
         rows.extend(spine_workflows(anatomy, &setup, config, &images, &setup.views)?);
     }
     Ok(rows)

@@ -95,3 +95,16 @@ fn the_automatic_initialisation_counts_its_capture_and_ci_gates_its_rate() {
     assert!(!report::succeeded(&row("single_view_vertebra", 0, 1.9, 1.0)));
     assert!(report::succeeded(&row("single_view_vertebra", 0, 1.3, 1.3)));
 }
+
+#[test]
+fn workflow_groups_parse_and_unknown_ones_are_named() {
+    use foramen_study::trial::Workflows;
+    let w = Workflows::parse("single,auto").unwrap();
+    assert!(w.single_device && w.single_spine && w.auto_init);
+    assert!(!w.joint_device && !w.multi_device && !w.multi_spine && !w.recovered);
+    let m = Workflows::parse("multi").unwrap();
+    assert!(m.joint_device && m.multi_device && m.multi_spine && !m.recovered && !m.single_spine);
+    assert_eq!(Workflows::parse("all").unwrap(), Workflows::ALL);
+    let e = Workflows::parse("single,bogus").unwrap_err();
+    assert!(e.contains("\"bogus\""), "{e}");
+}
