@@ -9,6 +9,7 @@ use foramen_imaging::device::{DeviceDesign, RasterSettings};
 use foramen_imaging::drr::PreparedVolume;
 use foramen_imaging::image::Image;
 use foramen_imaging::xray_io::{PngScale, write_png};
+use foramen_registration::neldermead::NelderMeadSettings;
 use foramen_study::StudyError;
 use foramen_study::anatomy::{Anatomy, default_ct_dir};
 use foramen_study::report::{self, Summary};
@@ -36,6 +37,10 @@ pub struct StudyArgs {
     /// Simulated image resolution relative to the 1536² detector (1 = full, 0.5 = 768²).
     #[arg(long)]
     detector_scale: Option<f64>,
+    /// End the last level of every registration with a Nelder–Mead search of at most this
+    /// many cost evaluations (0: CMA-ES alone, the default).
+    #[arg(long, default_value_t = 0)]
+    local_evals: usize,
     /// Fail (exit 1) when a workflow misses its threshold: `targets` (the accuracy
     /// targets, times `--slack`) or `ci` (the regression gate of the CI preset, README).
     #[arg(long)]
@@ -259,6 +264,22 @@ fn run(args: &StudyArgs) -> Result<ExitCode, StudyError> {
         config.detector_scale = s;
     }
     config.validate()?;
+    if args.local_evals > 0 {
+        let local = NelderMeadSettings {
+            max_evaluations: args.local_evals,
+            ..NelderMeadSettings::default()
+        };
+        for s in [
+            &mut config.schedule,
+            &mut config.rigid_spine,
+            &mut config.vertebra.schedule,
+            &mut config.device_refine,
+        ] {
+            if let Some(l) = s.levels.last_mut() {
+                l.local = Some(local.clone());
+            }
+        }
+    }
     config.workflows = Workflows::parse(&args.workflows).map_err(StudyError::Settings)?;
     let dir = args.ct.clone().unwrap_or_else(default_ct_dir);
     let t0 = Instant::now();
