@@ -176,12 +176,6 @@ pub struct ResultFile {
     pub seconds: f64,
 }
 
-fn raw<A: foramen_geometry::Frame, B: foramen_geometry::Frame>(p: &Pose<A, B>) -> [f64; 7] {
-    let t = p.translation();
-    let q = p.rotation();
-    [t.x, t.y, t.z, q.w, q.i, q.j, q.k]
-}
-
 fn pose<A: foramen_geometry::Frame, B: foramen_geometry::Frame>(
     a: &[f64; 7],
     what: &str,
@@ -197,6 +191,69 @@ fn metrics(stage: &str, run: &RunResult, seconds: f64) -> RunMetrics {
         levels: run.levels.clone(),
         seconds,
     }
+}
+
+/// [`workflows::multi_view_device`] step by step (the same calls, seeds and order, so the
+/// same result bit for bit), timing each run on its own: the per-view joint registrations,
+/// then the multi-view refinement. Returns the result and each run's wall time (s).
+#[allow(clippy::too_many_arguments)]
+fn multi_view_device_timed(
+    images: &[Vec<PreparedImage>],
+    model: &PreparedVolume<Device>,
+    pivot: &foramen_geometry::Point<Device>,
+    initial: &[Pose<Carm, Device>],
+    relative: &[Pose<Device, Device>],
+    single: &Schedule,
+    refine: &Schedule,
+    seed: u64,
+) -> Result<(workflows::MultiViewDevice, Vec<f64>), foramen_registration::engine::RegistrationError> {
+    if images.is_empty() || initial.len() != images.len() {
+        return Err(foramen_registration::engine::RegistrationError::Empty);
+    }
+    let mut per_view = Vec::with_capacity(images.len());
+    let mut runs = Vec::new();
+    let mut seconds = Vec::new();
+    for (k, imgs) in images.iter().enumerate() {
+        let t = Instant::now();
+        let r = workflows::device(
+            imgs,
+            model,
+            pivot,
+            initial[k],
+            relative,
+            single,
+            seed.wrapping_add(100 * k as u64),
+        )?;
+        seconds.push(t.elapsed().as_secs_f64());
+        per_view.push(r.pose);
+        runs.push(r.run);
+    }
+    let t = Instant::now();
+    let views: Vec<Pose<CarmView, Carm>> = per_view
+        .iter()
+        .map(|p| workflows::view_from_ref(p, &per_view[0]))
+        .collect();
+    let mut all = Vec::new();
+    let mut rel = Vec::new();
+    for (k, imgs) in images.iter().enumerate() {
+        for (j, img) in imgs.iter().enumerate() {
+            let mut img = img.clone();
+            img.view_from_ref = views[k];
+            all.push(img);
+            rel.push(relative[j]);
+        }
+    }
+    let r = workflows::device(&all, model, pivot, per_view[0], &rel, refine, seed.wrapping_add(1000))?;
+    seconds.push(t.elapsed().as_secs_f64());
+    runs.push(r.run);
+    Ok((
+        workflows::MultiViewDevice {
+            device: r.pose,
+            views,
+            runs,
+        },
+        seconds,
+    ))
 }
 
 /// Runs `foramen register`.
@@ -362,7 +419,7 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
                 .push(metrics("joint_device", &r.run, t.elapsed().as_secs_f64()));
             device_pose = Some(r.pose);
         } else {
-            let r = workflows::multi_view_device(
+            let (r, seconds) = multi_view_device_timed(
                 &per_view,
                 &prepared,
                 &model.rotation_centre,
@@ -373,21 +430,21 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
                 seed,
             )
             .map_err(|e| format!("multi-view device registration: {e}"))?;
-            for (k, run) in r.runs.iter().enumerate() {
+            for (k, (run, secs)) in r.runs.iter().zip(&seconds).enumerate() {
                 let name = if k + 1 == r.runs.len() {
                     "multi_view_device".to_string()
                 } else {
                     format!("joint_device_view{k}")
                 };
-                result.runs.push(metrics(&name, run, t.elapsed().as_secs_f64()));
+                result.runs.push(metrics(&name, run, *secs));
             }
             views = r.views;
             device_pose = Some(r.device);
         }
         model_keep = Some(model);
     }
-    result.device = device_pose.as_ref().map(raw);
-    result.views = views.iter().map(raw).collect();
+    result.device = device_pose.as_ref().map(Pose::to_array);
+    result.views = views.iter().map(Pose::to_array).collect();
 
     // Spine.
     let spine_idx: Vec<usize> = (0..spec.images.len())
@@ -431,7 +488,7 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
         result
             .runs
             .push(metrics("rigid_spine", &rigid.run, t.elapsed().as_secs_f64()));
-        result.rigid_spine = Some(raw(&rigid.pose));
+        result.rigid_spine = Some(rigid.pose.to_array());
         let t = Instant::now();
         let est = vec![rigid.pose; verts.len()];
         let vbv = workflows::vertebra_by_vertebra(
@@ -450,7 +507,7 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
             .vertebrae
             .iter()
             .zip(&vbv.pose)
-            .map(|(v, p)| (v.name.clone(), raw(p)))
+            .map(|(v, p)| (v.name.clone(), p.to_array()))
             .collect();
         vert_poses = vbv.pose;
         anatomy_keep = Some(anatomy);
@@ -460,8 +517,9 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
     let text = serde_json::to_string_pretty(&result).map_err(|e| e.to_string())?;
     std::fs::write(&out, text).map_err(|e| format!("{}: {e}", out.display()))?;
     println!(
-        "registration: {:.1} s; result written to {}",
+        "registration: {:.1} s in total ({:.1} s in the registration runs below); result written to {}",
         result.seconds,
+        result.runs.iter().map(|r| r.seconds).sum::<f64>(),
         out.display()
     );
     for r in &result.runs {

@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
-use foramen_geometry::Device;
+use foramen_geometry::{Device, Pose};
 use foramen_imaging::device::{DeviceDesign, RasterSettings};
 use foramen_imaging::drr::PreparedVolume;
 use foramen_imaging::image::Image;
@@ -64,12 +64,6 @@ pub struct StudyArgs {
     export_trial: usize,
 }
 
-fn raw<A: foramen_geometry::Frame, B: foramen_geometry::Frame>(p: &foramen_geometry::Pose<A, B>) -> [f64; 7] {
-    let t = p.translation();
-    let q = p.rotation();
-    [t.x, t.y, t.z, q.w, q.i, q.j, q.k]
-}
-
 /// Writes one trial as a `foramen register` problem with its truth.
 fn export(
     dir: &Path,
@@ -114,15 +108,15 @@ fn export(
         "ct": {"dir": ct_dir, "vertebrae": anatomy.vertebrae.iter().map(|v| v.name.clone()).collect::<Vec<_>>()},
         "device": {},
         "images": specs,
-        "configs": setup.configs.iter().map(raw).collect::<Vec<_>>(),
-        "init": {"spine": raw(&setup.spine_init), "device": setup.device_init.iter().map(raw).collect::<Vec<_>>()},
+        "configs": setup.configs.iter().map(Pose::to_array).collect::<Vec<_>>(),
+        "init": {"spine": setup.spine_init.to_array(), "device": setup.device_init.iter().map(Pose::to_array).collect::<Vec<_>>()},
         "settings": {"seed": args.seed},
     });
     let truth = serde_json::json!({
-        "device": raw(&setup.device),
-        "views": setup.views.iter().map(raw).collect::<Vec<_>>(),
-        "vertebrae": setup.vertebrae.iter().map(raw).collect::<Vec<_>>(),
-        "spine_undeformed": raw(&setup.spine),
+        "device": setup.device.to_array(),
+        "views": setup.views.iter().map(Pose::to_array).collect::<Vec<_>>(),
+        "vertebrae": setup.vertebrae.iter().map(Pose::to_array).collect::<Vec<_>>(),
+        "spine_undeformed": setup.spine.to_array(),
     });
     for (name, v) in [("problem.json", problem), ("truth.json", truth)] {
         let p = dir.join(name);

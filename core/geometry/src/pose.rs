@@ -178,6 +178,15 @@ impl<To: Frame, From: Frame> Pose<To, From> {
         RawPose::new([t.x, t.y, t.z], [q.w, q.i, q.j, q.k])
     }
 
+    /// The pose as `[tx, ty, tz, qw, qx, qy, qz]` (mm, unit quaternion), the array form of
+    /// [`Pose::to_raw`] that the JSON files of the CLI use.
+    #[must_use]
+    pub fn to_array(&self) -> [f64; 7] {
+        let t = self.translation();
+        let q = self.rotation();
+        [t.x, t.y, t.z, q.w, q.i, q.j, q.k]
+    }
+
     /// Translation distance (mm) and rotation angle (rad) between two poses of the same pair of
     /// frames: the magnitude of `self⁻¹ · other`'s parts.
     #[must_use]

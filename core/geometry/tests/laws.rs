@@ -48,6 +48,17 @@ proptest! {
     }
 
     #[test]
+    fn array_form_is_the_raw_form(p in pose::<Carm, Device>()) {
+        let a = p.to_array();
+        let r = p.to_raw();
+        prop_assert_eq!(&a[..3], &r.translation[..]);
+        prop_assert_eq!(&a[3..], &r.rotation_wxyz[..]);
+        let back = RawPose::<Carm, Device>::new([a[0], a[1], a[2]], [a[3], a[4], a[5], a[6]]).validate().unwrap();
+        let (mm, rad) = p.difference(&back);
+        prop_assert!(mm < 1e-9 && rad < 1e-9);
+    }
+
+    #[test]
     fn raw_round_trip_is_exact_enough(p in pose::<Carm, Device>()) {
         let q = p.to_raw().validate().unwrap();
         let (mm, rad) = p.difference(&q);

@@ -66,12 +66,10 @@ impl<S: Frame> Volume<S> {
     /// The header.
     #[must_use]
     pub fn header(&self) -> VolumeHeader {
-        let t = self.frame_from_voxel.translation();
-        let q = self.frame_from_voxel.rotation();
         VolumeHeader {
             dims: self.dims,
             spacing: self.spacing,
-            frame_from_voxel: [t.x, t.y, t.z, q.w, q.i, q.j, q.k],
+            frame_from_voxel: self.frame_from_voxel.to_array(),
         }
     }
 }
