@@ -1,6 +1,6 @@
-//! Imaging for Foramen: CT volumes and their labels, the C-arm camera model, the digitally
-//! reconstructed radiograph (DRR) renderer, the injection-device model, the X-ray simulator and
-//! X-ray image files.
+//! Imaging for Foramen: CT volumes (NIfTI files and DICOM series) and their labels, the C-arm
+//! camera model, the digitally reconstructed radiograph (DRR) renderer, the injection-device
+//! model, the X-ray simulator and X-ray image files.
 //!
 //! Lengths are millimetres; poses are `f64` and typed by frame; images and volumes are `f32`.
 //! Every parallel loop writes disjoint outputs in a fixed order, so results are bit-identical
@@ -11,6 +11,7 @@
 
 pub mod camera;
 pub mod device;
+pub mod dicom_ct;
 pub mod drr;
 pub mod image;
 pub mod labels;

@@ -419,7 +419,7 @@ pub(crate) fn write_dicom(path: &Path, x: &XrayImage) -> Result<(), XrayIoError>
 
 /// A decimal string (VR DS) of at most 16 characters: the shortest exact form when it fits,
 /// else scientific notation with as many digits as fit.
-fn ds(v: f64) -> String {
+pub(crate) fn ds(v: f64) -> String {
     let plain = format!("{v}");
     if plain.len() <= 16 {
         return plain;
