@@ -4,6 +4,7 @@
 //! report. Later subcommands (replay, registration, calibration, planning) join it here.
 #![forbid(unsafe_code)]
 
+mod drr_cmd;
 mod register_cmd;
 mod study_cmd;
 
@@ -59,6 +60,10 @@ enum Cmd {
     /// Register C-arm images to the CT and the device model (a documented JSON problem →
     /// JSON result with poses, quality metrics and timings; `--overlay` draws the outlines).
     Register(register_cmd::RegisterArgs),
+    /// Render a DRR of a CT (NIfTI or DICOM series) for an explicit C-arm geometry
+    /// (intrinsics and pose, or source and detector corners) to `.npy`, PNG or DICOM
+    /// (docs/drr.md).
+    Drr(drr_cmd::DrrArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -152,6 +157,7 @@ fn main() -> ExitCode {
         Cmd::Replay { log } => replay_cmd(&log),
         Cmd::Study(args) => study_cmd::study_cmd(&args),
         Cmd::Register(args) => register_cmd::register_cmd(&args),
+        Cmd::Drr(args) => drr_cmd::drr_cmd(&args),
         Cmd::Log {
             command: LogCmd::Inspect { log },
         } => inspect_cmd(&log),

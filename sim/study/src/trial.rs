@@ -205,7 +205,8 @@ pub fn orbital_view(iso: &Point<Carm>, angle: f64) -> Pose<CarmView, Carm> {
 
 /// The reference AP view: CT x (left) along image columns, CT −z (inferior) down the rows, rays
 /// along CT +y (anterior → posterior, the source under the table of a prone patient).
-fn ap_rotation() -> UnitQuaternion<f64> {
+#[must_use]
+pub fn ap_rotation() -> UnitQuaternion<f64> {
     UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(Matrix3::new(
         1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.0, 0.0,
     )))
