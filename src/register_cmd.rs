@@ -64,6 +64,10 @@ pub struct CtSpec {
     /// Folder with `cxr.nii.gz`, `mask.nii.gz` and `structures.csv` (TotalSegmentator), relative
     /// to the problem file.
     pub dir: PathBuf,
+    /// The CT itself, when not `dir/cxr.nii.gz`: a NIfTI file or a folder holding one DICOM CT
+    /// series, on the grid of `dir/mask.nii.gz`; relative to the problem file.
+    #[serde(default)]
+    pub volume: Option<PathBuf>,
     /// Structure names (default: the example CT's vertebrae T11–L3).
     #[serde(default)]
     pub vertebrae: Vec<String>,
@@ -455,7 +459,12 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
     if !spine_idx.is_empty() {
         let ct = spec.ct.as_ref().ok_or("spine images need a ct section")?;
         let names: Vec<&str> = ct.vertebrae.iter().map(String::as_str).collect();
-        let anatomy = Anatomy::load(&l.base.join(&ct.dir), &names).map_err(|e| e.to_string())?;
+        let dir = l.base.join(&ct.dir);
+        let volume = ct
+            .volume
+            .as_ref()
+            .map_or_else(|| dir.join("cxr.nii.gz"), |v| l.base.join(v));
+        let anatomy = Anatomy::load_with_ct(&dir, &volume, &names).map_err(|e| e.to_string())?;
         let init: Pose<Carm, Ct> = pose(spec.init.spine.as_ref().ok_or("init.spine is missing")?, "init.spine")?;
         let mut by_view: Vec<PreparedImage> = Vec::new();
         for &i in &spine_idx {

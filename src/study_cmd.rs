@@ -33,6 +33,10 @@ pub struct StudyArgs {
     /// The example CT folder (default `.cache/diffdrr/example-ct` or `FORAMEN_CT_DIR`).
     #[arg(long)]
     ct: Option<PathBuf>,
+    /// Read the CT itself from here instead of `cxr.nii.gz` in the `--ct` folder: a NIfTI file
+    /// or a folder holding one DICOM CT series (on the grid of the folder's `mask.nii.gz`).
+    #[arg(long)]
+    ct_volume: Option<PathBuf>,
     /// Simulated image resolution relative to the 1536² detector (1 = full, 0.5 = 768²).
     #[arg(long)]
     detector_scale: Option<f64>,
@@ -103,7 +107,7 @@ fn export(
         }
     }
     let ct_dir = std::fs::canonicalize(&anatomy.dir).unwrap_or_else(|_| anatomy.dir.clone());
-    let problem = serde_json::json!({
+    let mut problem = serde_json::json!({
         "version": 1,
         "ct": {"dir": ct_dir, "vertebrae": anatomy.vertebrae.iter().map(|v| v.name.clone()).collect::<Vec<_>>()},
         "device": {},
@@ -112,6 +116,9 @@ fn export(
         "init": {"spine": setup.spine_init.to_array(), "device": setup.device_init.iter().map(Pose::to_array).collect::<Vec<_>>()},
         "settings": {"seed": args.seed},
     });
+    if let Some(v) = &args.ct_volume {
+        problem["ct"]["volume"] = serde_json::json!(std::fs::canonicalize(v).unwrap_or_else(|_| v.clone()));
+    }
     let truth = serde_json::json!({
         "device": setup.device.to_array(),
         "views": setup.views.iter().map(Pose::to_array).collect::<Vec<_>>(),
@@ -264,7 +271,8 @@ fn run(args: &StudyArgs) -> Result<ExitCode, StudyError> {
     }
     let dir = args.ct.clone().unwrap_or_else(default_ct_dir);
     let t0 = Instant::now();
-    let anatomy = Anatomy::load(&dir, &[])?;
+    let volume = args.ct_volume.clone().unwrap_or_else(|| dir.join("cxr.nii.gz"));
+    let anatomy = Anatomy::load_with_ct(&dir, &volume, &[])?;
     let model = DeviceDesign::default()
         .build(&RasterSettings::default())
         .map_err(|e| StudyError::Settings(format!("device model: {e}")))?;
@@ -285,7 +293,7 @@ fn run(args: &StudyArgs) -> Result<ExitCode, StudyError> {
         mine.len(),
         args.trials,
         foramen_study::trial::detector(&config).width,
-        dir.display()
+        volume.display()
     );
     let bar = ProgressBar::new(mine.len() as u64);
     bar.set_style(

@@ -4,9 +4,9 @@
 
 use std::path::{Path, PathBuf};
 
+use foramen_imaging::dicom_ct::read_ct;
 use foramen_imaging::drr::PreparedVolume;
 use foramen_imaging::labels::{EXAMPLE_CT_VERTEBRAE, HuToMu, LabelTable, LabelVolume, ObjectVolume, extract_objects};
-use foramen_imaging::nifti::read_nifti;
 use foramen_imaging::volume::Volume;
 use foramen_imaging::xray::soft_tissue_background;
 use foramen_registration::workflows::VertebraObject;
@@ -48,13 +48,22 @@ impl Anatomy {
     /// # Errors
     /// [`StudyError::Ct`] naming the file and the problem.
     pub fn load(dir: &Path, names: &[&str]) -> Result<Self, StudyError> {
+        Self::load_with_ct(dir, &dir.join("cxr.nii.gz"), names)
+    }
+
+    /// [`Anatomy::load`] with the CT read from `ct` instead of `dir/cxr.nii.gz`: a NIfTI file
+    /// or a folder holding one DICOM CT series ([`read_ct`]), on the grid of `dir`'s
+    /// `mask.nii.gz`.
+    ///
+    /// # Errors
+    /// [`StudyError::Ct`] naming the file and the problem.
+    pub fn load_with_ct(dir: &Path, ct: &Path, names: &[&str]) -> Result<Self, StudyError> {
         let names: Vec<&str> = if names.is_empty() {
             EXAMPLE_CT_VERTEBRAE.to_vec()
         } else {
             names.to_vec()
         };
-        let ct_path = dir.join("cxr.nii.gz");
-        let ct = read_nifti(&ct_path).map_err(|e| StudyError::Ct(format!("{}: {e}", ct_path.display())))?;
+        let ct = read_ct(ct).map_err(|e| StudyError::Ct(e.to_string()))?;
         let mask_path = dir.join("mask.nii.gz");
         let labels =
             LabelVolume::read_nifti(&mask_path).map_err(|e| StudyError::Ct(format!("{}: {e}", mask_path.display())))?;
