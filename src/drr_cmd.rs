@@ -43,7 +43,7 @@ pub struct DrrArgs {
     #[arg(long, requires = "labels")]
     structures: Option<PathBuf>,
     /// The structures to render, comma-separated (e.g. `vertebrae_L1,vertebrae_L2`).
-    #[arg(long, alias = "vertebrae", requires = "labels", value_delimiter = ',')]
+    #[arg(long, visible_alias = "vertebrae", requires = "labels", value_delimiter = ',')]
     names: Vec<String>,
     /// A JSON geometry file (docs/drr.md); the options below override its fields.
     #[arg(long)]
