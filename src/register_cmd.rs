@@ -621,3 +621,107 @@ fn write_overlay(
         .map_err(|e| format!("{}: {e}", path.display()))?;
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use foramen_geometry::Voxel;
+    use foramen_geometry::nalgebra::{UnitQuaternion, Vector3};
+    use foramen_imaging::volume::Volume;
+
+    /// A small asymmetric device phantom, 1 mm voxels, centred on its frame.
+    fn phantom() -> Volume<Device> {
+        let n = 16;
+        let data = (0..n * n * n)
+            .map(|p| {
+                let (i, j, k) = (p % n, (p / n) % n, p / (n * n));
+                let rod = (i as f64 - 5.0).powi(2) + (j as f64 - 9.0).powi(2) < 5.0;
+                let ball = (i as f64 - 11.0).powi(2) + (j as f64 - 5.0).powi(2) + (k as f64 - 8.0).powi(2) < 7.0;
+                0.01 + if rod { 0.05 } else { 0.0 } + if ball { 0.08 } else { 0.0 }
+            })
+            .collect();
+        let c = -(n as f64 - 1.0) / 2.0;
+        Volume::new(
+            [n; 3],
+            [1.0; 3],
+            Pose::<Device, Voxel>::from_parts(Vector3::new(c, c, c), UnitQuaternion::identity()),
+            data,
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn the_timed_multi_view_device_is_the_workflow_bit_for_bit() {
+        let model = phantom();
+        let prepared = PreparedVolume::new(&model);
+        let pivot = foramen_geometry::Point::<Device>::origin();
+        // 1536 CIOS pixels binned 8× = the 0.125 level's scale.
+        let g = foramen_imaging::CarmGeometry::centred(192, 192, 0.194 * 8.0, 1020.0);
+        let iso = Vector3::new(0.0, 0.0, 700.0);
+        let views: Vec<Pose<CarmView, Carm>> = [0.0f64, 0.35]
+            .iter()
+            .map(|a| {
+                let r = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), *a);
+                Pose::<Carm, CarmView>::from_parts(iso - r * iso, r).inverse()
+            })
+            .collect();
+        let truth: Pose<Carm, Device> = Pose::from_parts(
+            Vector3::new(-3.0, 4.0, 690.0),
+            UnitQuaternion::from_euler_angles(0.4, 0.2, -0.3),
+        );
+        let configs: Vec<Pose<Device, Device>> = vec![
+            Pose::identity(),
+            Pose::from_parts(
+                Vector3::new(6.0, -3.0, 2.0),
+                UnitQuaternion::from_euler_angles(0.1, 0.1, -0.1),
+            ),
+        ];
+        let mut single = Schedule::standard();
+        single.levels.truncate(1);
+        single.levels[0].population = 6;
+        single.levels[0].max_iterations = 3;
+        let refine = single.clone();
+        let images: Vec<Vec<PreparedImage>> = views
+            .iter()
+            .map(|v| {
+                configs
+                    .iter()
+                    .map(|c| {
+                        let fixed = render(
+                            &g,
+                            &[DrrObject::new(&model, truth * *c).in_view(v)],
+                            &DrrSettings::default(),
+                        );
+                        PreparedImage::new(&fixed, &g, 8, &single.factors(), 0.125, Pose::identity_between()).unwrap()
+                    })
+                    .collect()
+            })
+            .collect();
+        let init: Vec<Pose<Carm, Device>> = views
+            .iter()
+            .map(|v| {
+                let t: Pose<CarmView, Device> = *v * truth;
+                let t: Pose<Carm, Device> = Pose::from_isometry(*t.isometry());
+                Pose::<Carm, Carm>::from_parts(Vector3::new(2.0, -1.0, 3.0), UnitQuaternion::identity()) * t
+            })
+            .collect();
+        let want =
+            workflows::multi_view_device(&images, &prepared, &pivot, &init, &configs, &single, &refine, 9).unwrap();
+        let (got, seconds) =
+            multi_view_device_timed(&images, &prepared, &pivot, &init, &configs, &single, &refine, 9).unwrap();
+        assert_eq!(got.device.to_array(), want.device.to_array());
+        let arrays = |v: &[Pose<CarmView, Carm>]| v.iter().map(Pose::to_array).collect::<Vec<_>>();
+        assert_eq!(arrays(&got.views), arrays(&want.views));
+        assert_eq!(got.runs.len(), 3);
+        for (a, b) in got.runs.iter().zip(&want.runs) {
+            assert_eq!(a.levels, b.levels);
+            assert!(a.levels[0].evaluations > 0);
+        }
+        assert_eq!(seconds.len(), got.runs.len());
+        assert!(seconds.iter().all(|s| s.is_finite() && *s >= 0.0), "{seconds:?}");
+        // Inconsistent inputs are the workflow's error, not a panic.
+        assert!(
+            multi_view_device_timed(&images, &prepared, &pivot, &init[..1], &configs, &single, &refine, 9).is_err()
+        );
+    }
+}
