@@ -23,6 +23,8 @@ const LABEL_MARGIN_MM: f64 = 3.0;
 /// Relative tolerance of the consistency checks of a geometry (square pixels, orthogonal
 /// detector edges, an intrinsic matrix that agrees with the pixel pitch and SDD).
 const GEOMETRY_TOLERANCE: f64 = 1e-6;
+/// The largest image rendered (pixels): 8192² (256 MiB of `f32`).
+const MAX_PIXELS: usize = 1 << 26;
 /// The default source-to-isocentre distance (mm), the study's.
 const DEFAULT_ISO_MM: f64 = 700.0;
 
@@ -338,6 +340,9 @@ pub fn resolve(spec: &GeometrySpec, ct: &Volume) -> Result<(CarmGeometry, Pose<C
     let [w, h] = spec.size.ok_or("the image size is missing (--size W,H or \"size\")")?;
     if w == 0 || h == 0 {
         return Err(format!("size {w}x{h}: both must be at least 1"));
+    }
+    if w.saturating_mul(h) > MAX_PIXELS {
+        return Err(format!("size {w}x{h}: more than {MAX_PIXELS} pixels"));
     }
     if spec.source.is_some() || spec.detector_corners.is_some() {
         let (Some(source), Some(corners)) = (spec.source, spec.detector_corners) else {
@@ -677,6 +682,13 @@ mod tests {
                 ..base.clone()
             })
             .contains("at least 1")
+        );
+        assert!(
+            bad(GeometrySpec {
+                size: Some([65535, 65535]),
+                ..base.clone()
+            })
+            .contains("more than")
         );
         assert!(
             bad(GeometrySpec {
