@@ -9,7 +9,8 @@
 //!   skipped. A file with the preamble that does not parse is an error.
 //! * **Series.** The files are grouped by `SeriesInstanceUID` (0020,000E). A folder holding
 //!   several series is refused with the list of them ([`DicomCtError::SeveralSeries`]) unless
-//!   [`SeriesOptions::series_uid`] picks one.
+//!   [`SeriesOptions::series_uid`] picks one; only the chosen series' files are checked
+//!   further, so other series (a localizer, a dose report) may hold anything.
 //! * **Transfer syntax.** Implicit VR Little Endian, Explicit VR Little or Big Endian (native
 //!   pixel data); an encapsulated (compressed) syntax is refused naming the file and its UID.
 //! * **Slices.** `Modality` (0008,0060) must be `CT`; one frame, `SamplesPerPixel` 1,
@@ -292,7 +293,6 @@ pub struct SeriesOptions {
 /// One decoded slice.
 struct Slice {
     path: PathBuf,
-    series: String,
     rows: usize,
     cols: usize,
     pixel_spacing: [f64; 2],
@@ -321,13 +321,16 @@ pub fn read_dicom_series_with(dir: impl AsRef<Path>, options: &SeriesOptions) ->
             path: dir.to_path_buf(),
         });
     }
-    let mut slices = Vec::with_capacity(files.len());
-    for f in &files {
-        slices.push(read_slice(f)?);
+    // Group first, so that files of other series (a localizer, a report) need not be CT
+    // slices when one series is chosen.
+    let mut objects = Vec::with_capacity(files.len());
+    for f in files {
+        let (obj, series) = open(&f)?;
+        objects.push((f, obj, series));
     }
     let mut by_series: BTreeMap<String, usize> = BTreeMap::new();
-    for s in &slices {
-        *by_series.entry(s.series.clone()).or_default() += 1;
+    for (_, _, s) in &objects {
+        *by_series.entry(s.clone()).or_default() += 1;
     }
     let series: Vec<(String, usize)> = by_series.into_iter().collect();
     let chosen = match &options.series_uid {
@@ -349,7 +352,12 @@ pub fn read_dicom_series_with(dir: impl AsRef<Path>, options: &SeriesOptions) ->
         }
         None => series[0].0.clone(),
     };
-    slices.retain(|s| s.series == chosen);
+    let mut slices = Vec::new();
+    for (path, obj, series) in objects {
+        if series == chosen {
+            slices.push(read_slice(&path, &obj)?);
+        }
+    }
     assemble(dir, slices)
 }
 
@@ -391,13 +399,30 @@ fn dicom_files(dir: &Path) -> Result<Vec<PathBuf>, DicomCtError> {
     Ok(out)
 }
 
-fn read_slice(path: &Path) -> Result<Slice, DicomCtError> {
+/// Opens a file and reads its `SeriesInstanceUID`.
+fn open(path: &Path) -> Result<(DefaultDicomObject, String), DicomCtError> {
     let obj: DefaultDicomObject = OpenFileOptions::new()
         .open_file(path)
         .map_err(|e| DicomCtError::Unreadable {
             path: path.to_path_buf(),
             reason: e.to_string(),
         })?;
+    let series = obj
+        .element_opt(tag::SERIES_INSTANCE_UID)
+        .ok()
+        .flatten()
+        .and_then(|e| e.to_str().ok().map(|s| s.trim_end_matches('\0').trim().to_owned()))
+        .filter(|s| !s.is_empty())
+        .ok_or_else(|| DicomCtError::BadAttribute {
+            path: path.to_path_buf(),
+            attribute: format!("SeriesInstanceUID {}", tag::SERIES_INSTANCE_UID),
+            reason: "missing".into(),
+        })?;
+    Ok((obj, series))
+}
+
+/// Decodes one slice of the chosen series.
+fn read_slice(path: &Path, obj: &DefaultDicomObject) -> Result<Slice, DicomCtError> {
     let ts = obj.meta().transfer_syntax().trim_end_matches('\0').trim().to_owned();
     if ![IMPLICIT_VR_LE, EXPLICIT_VR_LE, EXPLICIT_VR_BE].contains(&ts.as_str()) {
         return Err(DicomCtError::CompressedSyntax {
@@ -454,9 +479,6 @@ fn read_slice(path: &Path) -> Result<Slice, DicomCtError> {
             modality,
         });
     }
-    let series = text(tag::SERIES_INSTANCE_UID)
-        .filter(|s| !s.is_empty())
-        .ok_or_else(|| bad("SeriesInstanceUID", tag::SERIES_INSTANCE_UID, "missing".into()))?;
     let rows = uint(tag::ROWS, "Rows")? as usize;
     let cols = uint(tag::COLUMNS, "Columns")? as usize;
     if rows == 0 || cols == 0 {
@@ -586,7 +608,6 @@ fn read_slice(path: &Path) -> Result<Slice, DicomCtError> {
     }
     Ok(Slice {
         path: path.to_path_buf(),
-        series,
         rows,
         cols,
         pixel_spacing: [ps[0], ps[1]],

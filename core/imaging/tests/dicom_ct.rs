@@ -270,6 +270,27 @@ fn bad_series_give_their_errors() {
         read_dicom_series_with(&dir, &pick("9.9")).unwrap_err(),
         DicomCtError::NoSuchSeries { .. }
     ));
+    // A file of another series that is not a CT slice (a report without pixels) does not
+    // matter once the CT series is chosen.
+    let mut report = good[0].clone();
+    report.series = "1.2.3.888".into();
+    report.modality = "SR".into();
+    report.pixel_data = false;
+    let dir = tmp_dir("with-report");
+    write_all(&dir, &good, |k| format!("c{k}"));
+    write_slice(&dir.join("report.dcm"), &report);
+    assert!(matches!(
+        read_dicom_series(&dir).unwrap_err(),
+        DicomCtError::SeveralSeries { .. }
+    ));
+    assert_eq!(
+        read_dicom_series_with(&dir, &pick(&good[0].series)).unwrap(),
+        expected(Matrix3::identity())
+    );
+    assert!(matches!(
+        read_dicom_series_with(&dir, &pick("1.2.3.888")).unwrap_err(),
+        DicomCtError::NotCt { .. }
+    ));
 
     // Wrong modality.
     let mut s = good.clone();
