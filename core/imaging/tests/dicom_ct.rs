@@ -472,4 +472,5 @@ fn the_example_ct_round_trips_through_dicom() {
     }
     let (mm, rad) = back.frame_from_voxel.difference(&ct.frame_from_voxel);
     assert!(mm < 1e-9 && rad < 1e-9, "{mm} mm {rad} rad");
+    let _ = std::fs::remove_dir_all(&out);
 }
