@@ -64,6 +64,10 @@ pub struct CtSpec {
     /// Folder with `cxr.nii.gz`, `mask.nii.gz` and `structures.csv` (TotalSegmentator), relative
     /// to the problem file.
     pub dir: PathBuf,
+    /// The CT itself, when not `dir/cxr.nii.gz`: a NIfTI file or a folder holding one DICOM CT
+    /// series, on the grid of `dir/mask.nii.gz`; relative to the problem file.
+    #[serde(default)]
+    pub volume: Option<PathBuf>,
     /// Structure names (default: the example CT's vertebrae T11–L3).
     #[serde(default)]
     pub vertebrae: Vec<String>,
@@ -176,12 +180,6 @@ pub struct ResultFile {
     pub seconds: f64,
 }
 
-fn raw<A: foramen_geometry::Frame, B: foramen_geometry::Frame>(p: &Pose<A, B>) -> [f64; 7] {
-    let t = p.translation();
-    let q = p.rotation();
-    [t.x, t.y, t.z, q.w, q.i, q.j, q.k]
-}
-
 fn pose<A: foramen_geometry::Frame, B: foramen_geometry::Frame>(
     a: &[f64; 7],
     what: &str,
@@ -197,6 +195,69 @@ fn metrics(stage: &str, run: &RunResult, seconds: f64) -> RunMetrics {
         levels: run.levels.clone(),
         seconds,
     }
+}
+
+/// [`workflows::multi_view_device`] step by step (the same calls, seeds and order, so the
+/// same result bit for bit), timing each run on its own: the per-view joint registrations,
+/// then the multi-view refinement. Returns the result and each run's wall time (s).
+#[allow(clippy::too_many_arguments)]
+fn multi_view_device_timed(
+    images: &[Vec<PreparedImage>],
+    model: &PreparedVolume<Device>,
+    pivot: &foramen_geometry::Point<Device>,
+    initial: &[Pose<Carm, Device>],
+    relative: &[Pose<Device, Device>],
+    single: &Schedule,
+    refine: &Schedule,
+    seed: u64,
+) -> Result<(workflows::MultiViewDevice, Vec<f64>), foramen_registration::engine::RegistrationError> {
+    if images.is_empty() || initial.len() != images.len() {
+        return Err(foramen_registration::engine::RegistrationError::Empty);
+    }
+    let mut per_view = Vec::with_capacity(images.len());
+    let mut runs = Vec::new();
+    let mut seconds = Vec::new();
+    for (k, imgs) in images.iter().enumerate() {
+        let t = Instant::now();
+        let r = workflows::device(
+            imgs,
+            model,
+            pivot,
+            initial[k],
+            relative,
+            single,
+            seed.wrapping_add(100 * k as u64),
+        )?;
+        seconds.push(t.elapsed().as_secs_f64());
+        per_view.push(r.pose);
+        runs.push(r.run);
+    }
+    let t = Instant::now();
+    let views: Vec<Pose<CarmView, Carm>> = per_view
+        .iter()
+        .map(|p| workflows::view_from_ref(p, &per_view[0]))
+        .collect();
+    let mut all = Vec::new();
+    let mut rel = Vec::new();
+    for (k, imgs) in images.iter().enumerate() {
+        for (j, img) in imgs.iter().enumerate() {
+            let mut img = img.clone();
+            img.view_from_ref = views[k];
+            all.push(img);
+            rel.push(relative[j]);
+        }
+    }
+    let r = workflows::device(&all, model, pivot, per_view[0], &rel, refine, seed.wrapping_add(1000))?;
+    seconds.push(t.elapsed().as_secs_f64());
+    runs.push(r.run);
+    Ok((
+        workflows::MultiViewDevice {
+            device: r.pose,
+            views,
+            runs,
+        },
+        seconds,
+    ))
 }
 
 /// Runs `foramen register`.
@@ -362,7 +423,7 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
                 .push(metrics("joint_device", &r.run, t.elapsed().as_secs_f64()));
             device_pose = Some(r.pose);
         } else {
-            let r = workflows::multi_view_device(
+            let (r, seconds) = multi_view_device_timed(
                 &per_view,
                 &prepared,
                 &model.rotation_centre,
@@ -373,21 +434,21 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
                 seed,
             )
             .map_err(|e| format!("multi-view device registration: {e}"))?;
-            for (k, run) in r.runs.iter().enumerate() {
+            for (k, (run, secs)) in r.runs.iter().zip(&seconds).enumerate() {
                 let name = if k + 1 == r.runs.len() {
                     "multi_view_device".to_string()
                 } else {
                     format!("joint_device_view{k}")
                 };
-                result.runs.push(metrics(&name, run, t.elapsed().as_secs_f64()));
+                result.runs.push(metrics(&name, run, *secs));
             }
             views = r.views;
             device_pose = Some(r.device);
         }
         model_keep = Some(model);
     }
-    result.device = device_pose.as_ref().map(raw);
-    result.views = views.iter().map(raw).collect();
+    result.device = device_pose.as_ref().map(Pose::to_array);
+    result.views = views.iter().map(Pose::to_array).collect();
 
     // Spine.
     let spine_idx: Vec<usize> = (0..spec.images.len())
@@ -398,7 +459,12 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
     if !spine_idx.is_empty() {
         let ct = spec.ct.as_ref().ok_or("spine images need a ct section")?;
         let names: Vec<&str> = ct.vertebrae.iter().map(String::as_str).collect();
-        let anatomy = Anatomy::load(&l.base.join(&ct.dir), &names).map_err(|e| e.to_string())?;
+        let dir = l.base.join(&ct.dir);
+        let volume = ct
+            .volume
+            .as_ref()
+            .map_or_else(|| dir.join("cxr.nii.gz"), |v| l.base.join(v));
+        let anatomy = Anatomy::load_with_ct(&dir, &volume, &names).map_err(|e| e.to_string())?;
         let init: Pose<Carm, Ct> = pose(spec.init.spine.as_ref().ok_or("init.spine is missing")?, "init.spine")?;
         let mut by_view: Vec<PreparedImage> = Vec::new();
         for &i in &spine_idx {
@@ -431,7 +497,7 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
         result
             .runs
             .push(metrics("rigid_spine", &rigid.run, t.elapsed().as_secs_f64()));
-        result.rigid_spine = Some(raw(&rigid.pose));
+        result.rigid_spine = Some(rigid.pose.to_array());
         let t = Instant::now();
         let est = vec![rigid.pose; verts.len()];
         let vbv = workflows::vertebra_by_vertebra(
@@ -450,7 +516,7 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
             .vertebrae
             .iter()
             .zip(&vbv.pose)
-            .map(|(v, p)| (v.name.clone(), raw(p)))
+            .map(|(v, p)| (v.name.clone(), p.to_array()))
             .collect();
         vert_poses = vbv.pose;
         anatomy_keep = Some(anatomy);
@@ -460,8 +526,9 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
     let text = serde_json::to_string_pretty(&result).map_err(|e| e.to_string())?;
     std::fs::write(&out, text).map_err(|e| format!("{}: {e}", out.display()))?;
     println!(
-        "registration: {:.1} s; result written to {}",
+        "registration: {:.1} s in total ({:.1} s in the registration runs below); result written to {}",
         result.seconds,
+        result.runs.iter().map(|r| r.seconds).sum::<f64>(),
         out.display()
     );
     for r in &result.runs {
@@ -553,4 +620,108 @@ fn write_overlay(
     wr.write_image_data(&rgb)
         .map_err(|e| format!("{}: {e}", path.display()))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use foramen_geometry::Voxel;
+    use foramen_geometry::nalgebra::{UnitQuaternion, Vector3};
+    use foramen_imaging::volume::Volume;
+
+    /// A small asymmetric device phantom, 1 mm voxels, centred on its frame.
+    fn phantom() -> Volume<Device> {
+        let n = 16;
+        let data = (0..n * n * n)
+            .map(|p| {
+                let (i, j, k) = (p % n, (p / n) % n, p / (n * n));
+                let rod = (i as f64 - 5.0).powi(2) + (j as f64 - 9.0).powi(2) < 5.0;
+                let ball = (i as f64 - 11.0).powi(2) + (j as f64 - 5.0).powi(2) + (k as f64 - 8.0).powi(2) < 7.0;
+                0.01 + if rod { 0.05 } else { 0.0 } + if ball { 0.08 } else { 0.0 }
+            })
+            .collect();
+        let c = -(n as f64 - 1.0) / 2.0;
+        Volume::new(
+            [n; 3],
+            [1.0; 3],
+            Pose::<Device, Voxel>::from_parts(Vector3::new(c, c, c), UnitQuaternion::identity()),
+            data,
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn the_timed_multi_view_device_is_the_workflow_bit_for_bit() {
+        let model = phantom();
+        let prepared = PreparedVolume::new(&model);
+        let pivot = foramen_geometry::Point::<Device>::origin();
+        // 1536 CIOS pixels binned 8× = the 0.125 level's scale.
+        let g = foramen_imaging::CarmGeometry::centred(192, 192, 0.194 * 8.0, 1020.0);
+        let iso = Vector3::new(0.0, 0.0, 700.0);
+        let views: Vec<Pose<CarmView, Carm>> = [0.0f64, 0.35]
+            .iter()
+            .map(|a| {
+                let r = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), *a);
+                Pose::<Carm, CarmView>::from_parts(iso - r * iso, r).inverse()
+            })
+            .collect();
+        let truth: Pose<Carm, Device> = Pose::from_parts(
+            Vector3::new(-3.0, 4.0, 690.0),
+            UnitQuaternion::from_euler_angles(0.4, 0.2, -0.3),
+        );
+        let configs: Vec<Pose<Device, Device>> = vec![
+            Pose::identity(),
+            Pose::from_parts(
+                Vector3::new(6.0, -3.0, 2.0),
+                UnitQuaternion::from_euler_angles(0.1, 0.1, -0.1),
+            ),
+        ];
+        let mut single = Schedule::standard();
+        single.levels.truncate(1);
+        single.levels[0].population = 6;
+        single.levels[0].max_iterations = 3;
+        let refine = single.clone();
+        let images: Vec<Vec<PreparedImage>> = views
+            .iter()
+            .map(|v| {
+                configs
+                    .iter()
+                    .map(|c| {
+                        let fixed = render(
+                            &g,
+                            &[DrrObject::new(&model, truth * *c).in_view(v)],
+                            &DrrSettings::default(),
+                        );
+                        PreparedImage::new(&fixed, &g, 8, &single.factors(), 0.125, Pose::identity_between()).unwrap()
+                    })
+                    .collect()
+            })
+            .collect();
+        let init: Vec<Pose<Carm, Device>> = views
+            .iter()
+            .map(|v| {
+                let t: Pose<CarmView, Device> = *v * truth;
+                let t: Pose<Carm, Device> = Pose::from_isometry(*t.isometry());
+                Pose::<Carm, Carm>::from_parts(Vector3::new(2.0, -1.0, 3.0), UnitQuaternion::identity()) * t
+            })
+            .collect();
+        let want =
+            workflows::multi_view_device(&images, &prepared, &pivot, &init, &configs, &single, &refine, 9).unwrap();
+        let (got, seconds) =
+            multi_view_device_timed(&images, &prepared, &pivot, &init, &configs, &single, &refine, 9).unwrap();
+        assert_eq!(got.device.to_array(), want.device.to_array());
+        let arrays = |v: &[Pose<CarmView, Carm>]| v.iter().map(Pose::to_array).collect::<Vec<_>>();
+        assert_eq!(arrays(&got.views), arrays(&want.views));
+        assert_eq!(got.runs.len(), 3);
+        for (a, b) in got.runs.iter().zip(&want.runs) {
+            assert_eq!(a.levels, b.levels);
+            assert!(a.levels[0].evaluations > 0);
+        }
+        assert_eq!(seconds.len(), got.runs.len());
+        assert!(seconds.iter().all(|s| s.is_finite() && *s >= 0.0), "{seconds:?}");
+        // Inconsistent inputs are the workflow's error, not a panic.
+        assert!(
+            multi_view_device_timed(&images, &prepared, &pivot, &init[..1], &configs, &single, &refine, 9).is_err()
+        );
+    }
 }

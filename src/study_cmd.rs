@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
-use foramen_geometry::Device;
+use foramen_geometry::{Device, Pose};
 use foramen_imaging::device::{DeviceDesign, RasterSettings};
 use foramen_imaging::drr::PreparedVolume;
 use foramen_imaging::image::Image;
@@ -34,6 +34,10 @@ pub struct StudyArgs {
     /// The example CT folder (default `.cache/diffdrr/example-ct` or `FORAMEN_CT_DIR`).
     #[arg(long)]
     ct: Option<PathBuf>,
+    /// Read the CT itself from here instead of `cxr.nii.gz` in the `--ct` folder: a NIfTI file
+    /// or a folder holding one DICOM CT series (on the grid of the folder's `mask.nii.gz`).
+    #[arg(long)]
+    ct_volume: Option<PathBuf>,
     /// Simulated image resolution relative to the 1536² detector (1 = full, 0.5 = 768²).
     #[arg(long)]
     detector_scale: Option<f64>,
@@ -69,12 +73,6 @@ pub struct StudyArgs {
     /// The trial `--export` writes.
     #[arg(long, default_value_t = 0)]
     export_trial: usize,
-}
-
-fn raw<A: foramen_geometry::Frame, B: foramen_geometry::Frame>(p: &foramen_geometry::Pose<A, B>) -> [f64; 7] {
-    let t = p.translation();
-    let q = p.rotation();
-    [t.x, t.y, t.z, q.w, q.i, q.j, q.k]
 }
 
 /// Writes one trial as a `foramen register` problem with its truth.
@@ -116,20 +114,23 @@ fn export(
         }
     }
     let ct_dir = std::fs::canonicalize(&anatomy.dir).unwrap_or_else(|_| anatomy.dir.clone());
-    let problem = serde_json::json!({
+    let mut problem = serde_json::json!({
         "version": 1,
         "ct": {"dir": ct_dir, "vertebrae": anatomy.vertebrae.iter().map(|v| v.name.clone()).collect::<Vec<_>>()},
         "device": {},
         "images": specs,
-        "configs": setup.configs.iter().map(raw).collect::<Vec<_>>(),
-        "init": {"spine": raw(&setup.spine_init), "device": setup.device_init.iter().map(raw).collect::<Vec<_>>()},
+        "configs": setup.configs.iter().map(Pose::to_array).collect::<Vec<_>>(),
+        "init": {"spine": setup.spine_init.to_array(), "device": setup.device_init.iter().map(Pose::to_array).collect::<Vec<_>>()},
         "settings": {"seed": args.seed},
     });
+    if let Some(v) = &args.ct_volume {
+        problem["ct"]["volume"] = serde_json::json!(std::fs::canonicalize(v).unwrap_or_else(|_| v.clone()));
+    }
     let truth = serde_json::json!({
-        "device": raw(&setup.device),
-        "views": setup.views.iter().map(raw).collect::<Vec<_>>(),
-        "vertebrae": setup.vertebrae.iter().map(raw).collect::<Vec<_>>(),
-        "spine_undeformed": raw(&setup.spine),
+        "device": setup.device.to_array(),
+        "views": setup.views.iter().map(Pose::to_array).collect::<Vec<_>>(),
+        "vertebrae": setup.vertebrae.iter().map(Pose::to_array).collect::<Vec<_>>(),
+        "spine_undeformed": setup.spine.to_array(),
     });
     for (name, v) in [("problem.json", problem), ("truth.json", truth)] {
         let p = dir.join(name);
@@ -283,7 +284,8 @@ fn run(args: &StudyArgs) -> Result<ExitCode, StudyError> {
     config.workflows = Workflows::parse(&args.workflows).map_err(StudyError::Settings)?;
     let dir = args.ct.clone().unwrap_or_else(default_ct_dir);
     let t0 = Instant::now();
-    let anatomy = Anatomy::load(&dir, &[])?;
+    let volume = args.ct_volume.clone().unwrap_or_else(|| dir.join("cxr.nii.gz"));
+    let anatomy = Anatomy::load_with_ct(&dir, &volume, &[])?;
     let model = DeviceDesign::default()
         .build(&RasterSettings::default())
         .map_err(|e| StudyError::Settings(format!("device model: {e}")))?;
@@ -304,7 +306,7 @@ fn run(args: &StudyArgs) -> Result<ExitCode, StudyError> {
         mine.len(),
         args.trials,
         foramen_study::trial::detector(&config).width,
-        dir.display()
+        volume.display()
     );
     let bar = ProgressBar::new(mine.len() as u64);
     bar.set_style(
