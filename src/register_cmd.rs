@@ -12,7 +12,7 @@ use foramen_imaging::image::Image;
 use foramen_imaging::xray_io::{PixelMeaning, read_xray};
 use foramen_registration::pipeline::{PreparedImage, RunResult, Schedule};
 use foramen_registration::preprocess::{log_transform, smoothed_gradients};
-use foramen_registration::workflows::{self, VertebraSettings};
+use foramen_registration::workflows::{self, AutoInitSettings, VertebraSettings};
 use foramen_study::anatomy::Anatomy;
 use serde::{Deserialize, Serialize};
 
@@ -94,6 +94,29 @@ pub struct InitSpec {
     /// Per view `k`, the device (configuration 0) in view `k`'s source frame.
     #[serde(default)]
     pub device: Vec<[f64; 7]>,
+    /// Without `spine`: initialise the spine automatically from the nominal set-up
+    /// (`workflows::automatic_rigid_spine`).
+    #[serde(default)]
+    pub automatic: Option<AutomaticSpec>,
+}
+
+/// The nominal set-up the automatic initialisation starts from: the CT's spine centre (the mean
+/// of the listed vertebrae's centroids) at the isocentre, `source_to_iso_mm` along the reference
+/// view's beam, in the AP orientation (CT x along the image columns, CT −z down the rows, rays
+/// along CT +y).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AutomaticSpec {
+    /// Source to isocentre (mm).
+    #[serde(default = "default_source_to_iso")]
+    pub source_to_iso_mm: f64,
+    /// The multi-start search (default: `AutoInitSettings::default()`).
+    #[serde(default)]
+    pub search: Option<AutoInitSettings>,
+}
+
+fn default_source_to_iso() -> f64 {
+    700.0
 }
 
 /// Settings.
@@ -172,6 +195,9 @@ pub struct ResultFile {
     pub views: Vec<[f64; 7]>,
     /// `T_{C0←CT}` of the rigid spine registration.
     pub rigid_spine: Option<[f64; 7]>,
+    /// Which start of the automatic initialisation won (with `init.automatic`).
+    #[serde(default)]
+    pub auto_init_start: Option<usize>,
     /// `T_{C0←CT,m}` per vertebra (vertebra-by-vertebra).
     pub vertebrae: Vec<(String, [f64; 7])>,
     /// Per registration run.
@@ -329,6 +355,7 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
         device: None,
         views: Vec::new(),
         rigid_spine: None,
+        auto_init_start: None,
         vertebrae: Vec::new(),
         runs: Vec::new(),
         seconds: 0.0,
@@ -465,7 +492,10 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
             .as_ref()
             .map_or_else(|| dir.join("cxr.nii.gz"), |v| l.base.join(v));
         let anatomy = Anatomy::load_with_ct(&dir, &volume, &names).map_err(|e| e.to_string())?;
-        let init: Pose<Carm, Ct> = pose(spec.init.spine.as_ref().ok_or("init.spine is missing")?, "init.spine")?;
+        let init: Option<Pose<Carm, Ct>> = spec.init.spine.as_ref().map(|p| pose(p, "init.spine")).transpose()?;
+        if init.is_none() && spec.init.automatic.is_none() {
+            return Err("spine images need init.spine or init.automatic".into());
+        }
         let mut by_view: Vec<PreparedImage> = Vec::new();
         for &i in &spine_idx {
             let k = spec.images[i].view;
@@ -485,15 +515,53 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
         let verts = anatomy.objects();
         let t = Instant::now();
         let context = &anatomy.prepared_background;
-        let rigid = workflows::rigid_spine(
-            &by_view[..1],
-            &verts,
-            Some(context),
-            init,
-            &schedule,
-            seed.wrapping_add(1),
-        )
-        .map_err(|e| format!("rigid spine registration: {e}"))?;
+        let rigid = match (init, &spec.init.automatic) {
+            (Some(init), _) => workflows::rigid_spine(
+                &by_view[..1],
+                &verts,
+                Some(context),
+                init,
+                &schedule,
+                seed.wrapping_add(1),
+            )
+            .map_err(|e| format!("rigid spine registration: {e}"))?,
+            (None, Some(a)) => {
+                if !(a.source_to_iso_mm.is_finite() && a.source_to_iso_mm > 0.0) {
+                    return Err(format!(
+                        "init.automatic.source_to_iso_mm = {}: must be a positive distance",
+                        a.source_to_iso_mm
+                    ));
+                }
+                let n = anatomy.vertebrae.len().max(1) as f64;
+                let c = anatomy
+                    .vertebrae
+                    .iter()
+                    .fold(foramen_geometry::nalgebra::Vector3::zeros(), |s, v| {
+                        s + v.centroid_frame.translation()
+                    })
+                    / n;
+                let ap = foramen_study::trial::ap_rotation();
+                let nominal: Pose<Carm, Ct> = Pose::from_parts(
+                    foramen_geometry::nalgebra::Vector3::new(0.0, 0.0, a.source_to_iso_mm) - ap * c,
+                    ap,
+                );
+                let search = a.search.clone().unwrap_or_default();
+                let r = workflows::automatic_rigid_spine(
+                    &by_view[..1],
+                    &verts,
+                    Some(context),
+                    nominal,
+                    &search,
+                    &schedule,
+                    seed.wrapping_add(1),
+                )
+                .map_err(|e| format!("automatic spine initialisation: {e}"))?;
+                tracing::info!(start = r.start, costs = ?r.start_costs, "automatic initialisation");
+                result.auto_init_start = Some(r.start);
+                r.registered
+            }
+            (None, None) => return Err("spine images need init.spine or init.automatic".into()),
+        };
         result
             .runs
             .push(metrics("rigid_spine", &rigid.run, t.elapsed().as_secs_f64()));
