@@ -330,6 +330,8 @@ pub fn ci_threshold(workflow: &str) -> Option<(f64, f64)> {
         "single_view_rigid_spine" => (4.5, 7.0),
         "single_view_vertebra" => (3.5, 1.0),
         "single_view_device" => (8.0, 12.0),
+        "single_view_joint_device" => (10.0, 3.0),
+        "multi_view_device" => (1.0, 1.0),
         _ => return None,
     })
 }

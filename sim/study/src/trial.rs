@@ -66,7 +66,8 @@ impl Workflows {
 
     /// Parses a comma-separated list of groups: `all`, `single` (single-view device and
     /// spine), `multi` (joint device, multi-view device and spine), `device`, `spine`, `auto`,
-    /// `recovered`.
+    /// `recovered`; or single members: `single_device`, `joint_device`, `multi_device`,
+    /// `single_spine`, `multi_spine`.
     ///
     /// # Errors
     /// A message naming the unknown group.
@@ -94,12 +95,18 @@ impl Workflows {
                     w.single_spine = true;
                     w.multi_spine = true;
                 }
-                "auto" => w.auto_init = true,
+                "auto" | "auto_init" => w.auto_init = true,
                 "recovered" => w.recovered = true,
+                "single_device" => w.single_device = true,
+                "joint_device" => w.joint_device = true,
+                "multi_device" => w.multi_device = true,
+                "single_spine" => w.single_spine = true,
+                "multi_spine" => w.multi_spine = true,
                 other => {
                     return Err(format!(
                         "--workflows {list:?}: unknown group {other:?}; expected a comma-separated list of \
-                         all, single, multi, device, spine, auto, recovered"
+                         all, single, multi, device, spine, auto, recovered, or one of single_device, \
+                         joint_device, multi_device, single_spine, multi_spine"
                     ));
                 }
             }
