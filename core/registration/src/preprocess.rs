@@ -238,62 +238,24 @@ pub fn sobel_y(img: &Image) -> Image {
 pub fn smoothed_gradients(img: &Image, k: usize) -> (Image, Image) {
     let (w, h) = (img.width, img.height);
     assert!(w > 0 && h > 0, "empty image");
-    // Fused: blur rows → (blur columns, then the Sobel's horizontal taps) per row → the
-    // Sobel's vertical taps. Same operations in the same order as the separate passes, so the
-    // result is bit-identical to `sobel_x(&gaussian_blur(img, k))` and `sobel_y(…)`.
-    let blurred_rows = if k > 1 {
-        let kern = opencv_gaussian_kernel(k, 0.0);
-        let t = convolve_separable(img, &kern, &[1.0], Border::Reflect101);
-        Some((t, kern))
+    let kern = if k > 1 {
+        opencv_gaussian_kernel(k, 0.0)
     } else {
-        None
+        Vec::new()
     };
-    // Per row: D = B[x+1] − B[x−1], S = B[x−1] + 2B[x] + B[x+1] (REFLECT_101).
-    let mut d_img = vec![0.0f32; w * h];
-    let mut s_img = vec![0.0f32; w * h];
-    d_img
-        .par_chunks_mut(w)
-        .zip(s_img.par_chunks_mut(w))
-        .enumerate()
-        .for_each(|(y, (drow, srow))| {
-            let mut b = vec![0.0f32; w + 2];
-            {
-                let bi = &mut b[1..=w];
-                match &blurred_rows {
-                    Some((t, kern)) => {
-                        let r = kern.len() / 2;
-                        for (j, &kj) in kern.iter().enumerate() {
-                            let yi = border_index(y as isize + j as isize - r as isize, h, Border::Reflect101);
-                            for (o, &v) in bi.iter_mut().zip(&t.pixels[yi * w..(yi + 1) * w]) {
-                                *o += kj * v;
-                            }
-                        }
-                    }
-                    None => bi.copy_from_slice(&img.pixels[y * w..(y + 1) * w]),
-                }
-            }
-            b[0] = b[1 + border_index(-1, w, Border::Reflect101)];
-            b[w + 1] = b[1 + border_index(w as isize, w, Border::Reflect101)];
-            for (x, (dv, sv)) in drow.iter_mut().zip(srow.iter_mut()).enumerate() {
-                let (l, c, r) = (b[x], b[x + 1], b[x + 2]);
-                *dv = ((0.0 + -l) + 0.0 * c) + r;
-                *sv = ((0.0 + l) + 2.0 * c) + r;
-            }
-        });
     let mut gx = vec![0.0f32; w * h];
     let mut gy = vec![0.0f32; w * h];
-    gx.par_chunks_mut(w)
-        .zip(gy.par_chunks_mut(w))
+    gx.par_chunks_mut(GRADIENT_BAND_ROWS * w)
+        .zip(gy.par_chunks_mut(GRADIENT_BAND_ROWS * w))
         .enumerate()
-        .for_each(|(y, (gxr, gyr))| {
-            let up = border_index(y as isize - 1, h, Border::Reflect101);
-            let dn = border_index(y as isize + 1, h, Border::Reflect101);
-            let (d0, d1, d2) = (&d_img[up * w..][..w], &d_img[y * w..][..w], &d_img[dn * w..][..w]);
-            let (s0, s1, s2) = (&s_img[up * w..][..w], &s_img[y * w..][..w], &s_img[dn * w..][..w]);
-            for x in 0..w {
-                gxr[x] = ((0.0 + d0[x]) + 2.0 * d1[x]) + d2[x];
-                gyr[x] = ((0.0 + -s0[x]) + 0.0 * s1[x]) + s2[x];
-            }
+        .for_each(|(band, (gxb, gyb))| {
+            gradient_band(img, &kern, band * GRADIENT_BAND_ROWS, gxb.len() / w, |i, d, s| {
+                let (gxr, gyr) = (&mut gxb[i * w..(i + 1) * w], &mut gyb[i * w..(i + 1) * w]);
+                sobel_vertical_taps(d, s, gxr.iter_mut().zip(gyr.iter_mut()), |(ox, oy), gxv, gyv| {
+                    *ox = gxv;
+                    *oy = gyv;
+                });
+            });
         });
     (
         Image {
@@ -307,6 +269,158 @@ pub fn smoothed_gradients(img: &Image, k: usize) -> (Image, Image) {
             pixels: gy,
         },
     )
+}
+
+/// [`smoothed_gradients`] with the two gradients interleaved per pixel, `[gx, gy]` (the
+/// layout the patch gradient-NCC reads); bit-identical values.
+///
+/// # Panics
+/// If `k > 1` is even, or the image is empty.
+#[must_use]
+pub fn smoothed_gradients_interleaved(img: &Image, k: usize) -> Vec<[f32; 2]> {
+    let (w, h) = (img.width, img.height);
+    assert!(w > 0 && h > 0, "empty image");
+    let kern = if k > 1 {
+        opencv_gaussian_kernel(k, 0.0)
+    } else {
+        Vec::new()
+    };
+    let mut g = vec![[0.0f32; 2]; w * h];
+    g.par_chunks_mut(GRADIENT_BAND_ROWS * w)
+        .enumerate()
+        .for_each(|(band, gb)| {
+            gradient_band(img, &kern, band * GRADIENT_BAND_ROWS, gb.len() / w, |i, d, s| {
+                sobel_vertical_taps(d, s, gb[i * w..(i + 1) * w].iter_mut(), |o, gxv, gyv| *o = [gxv, gyv]);
+            });
+        });
+    g
+}
+
+/// Rows per parallel task of [`smoothed_gradients`].
+const GRADIENT_BAND_ROWS: usize = 32;
+
+/// The Sobel's vertical taps for one output row from the rows above, at and below of
+/// `D = B[x+1] − B[x−1]` and `S = B[x−1] + 2B[x] + B[x+1]`.
+#[inline(always)]
+fn sobel_vertical_taps<T>(
+    d: [&[f32]; 3],
+    s: [&[f32]; 3],
+    out: impl Iterator<Item = T>,
+    mut put: impl FnMut(T, f32, f32),
+) {
+    let (dd, ss) = (d[0].iter().zip(d[1]).zip(d[2]), s[0].iter().zip(s[1]).zip(s[2]));
+    for (o, (((&d0, &d1), &d2), ((&s0, &s1), &s2))) in out.zip(dd.zip(ss)) {
+        // `0.0 * s1` as the separate pass computes it (not always 0: inf, NaN).
+        put(o, ((0.0 + d0) + 2.0 * d1) + d2, ((0.0 + -s0) + 0.0 * s1) + s2);
+    }
+}
+
+/// The fused blur + Sobel partials of [`smoothed_gradients`] for the `nb` rows from `ya`:
+/// calls `emit(i, [D rows up, at, down], [S rows …])` for each row `ya + i`. Fused, in fixed
+/// bands of rows (each band recomputes the few halo rows it needs, so the result does not
+/// depend on the thread count): blur rows → (blur columns, then the Sobel's horizontal taps)
+/// per row → the Sobel's vertical taps. Same operations in the same order as the separate
+/// passes, so the result is bit-identical to `sobel_x(&gaussian_blur(img, k))` and
+/// `sobel_y(…)`.
+fn gradient_band(
+    img: &Image,
+    kern: &[f32],
+    ya: usize,
+    nb: usize,
+    mut emit: impl FnMut(usize, [&[f32]; 3], [&[f32]; 3]),
+) {
+    let (w, h) = (img.width, img.height);
+    let refl = |i: isize, n: usize| border_index(i, n, Border::Reflect101);
+    let span = |it: &mut dyn Iterator<Item = usize>| it.fold((usize::MAX, 0), |(a, b), v| (a.min(v), b.max(v)));
+    // Rows whose Sobel partials (D, S) the band reads, then the horizontally blurred rows
+    // those need.
+    let (dlo, dhi) = span(&mut (ya..ya + nb).flat_map(|y| [refl(y as isize - 1, h), y, refl(y as isize + 1, h)]));
+    let rk = kern.len() / 2;
+    let blurred_rows = if kern.is_empty() {
+        None
+    } else {
+        let (tlo, thi) = span(
+            &mut (dlo..=dhi).flat_map(|yy| (0..kern.len()).map(move |j| refl((yy + j) as isize - rk as isize, h))),
+        );
+        let mut t = vec![0.0f32; (thi - tlo + 1) * w];
+        let mut padded = Vec::with_capacity(w + 2 * rk);
+        for (i, out) in t.chunks_exact_mut(w).enumerate() {
+            let row = &img.pixels[(tlo + i) * w..(tlo + i + 1) * w];
+            padded.clear();
+            padded.extend((0..rk).map(|i| row[refl(i as isize - rk as isize, w)]));
+            padded.extend_from_slice(row);
+            padded.extend((0..rk).map(|i| row[refl((w + i) as isize, w)]));
+            let taps: Vec<&[f32]> = (0..kern.len()).map(|j| &padded[j..j + w]).collect();
+            accumulate_taps(out, kern, &taps);
+        }
+        Some((t, tlo))
+    };
+    let nd = dhi - dlo + 1;
+    let mut d_rows = vec![0.0f32; nd * w];
+    let mut s_rows = vec![0.0f32; nd * w];
+    let mut b = vec![0.0f32; w + 2];
+    for (i, (drow, srow)) in d_rows.chunks_exact_mut(w).zip(s_rows.chunks_exact_mut(w)).enumerate() {
+        let yy = dlo + i;
+        {
+            let bi = &mut b[1..=w];
+            match &blurred_rows {
+                Some((t, tlo)) => {
+                    let taps: Vec<&[f32]> = (0..kern.len())
+                        .map(|j| {
+                            let yi = refl((yy + j) as isize - rk as isize, h) - tlo;
+                            &t[yi * w..(yi + 1) * w]
+                        })
+                        .collect();
+                    accumulate_taps(bi, kern, &taps);
+                }
+                None => bi.copy_from_slice(&img.pixels[yy * w..(yy + 1) * w]),
+            }
+        }
+        b[0] = b[1 + refl(-1, w)];
+        b[w + 1] = b[1 + refl(w as isize, w)];
+        // D = B[x+1] − B[x−1], S = B[x−1] + 2B[x] + B[x+1] (REFLECT_101).
+        for (((dv, sv), (&l, &c)), &r) in drow
+            .iter_mut()
+            .zip(srow.iter_mut())
+            .zip(b[..w].iter().zip(&b[1..=w]))
+            .zip(&b[2..])
+        {
+            *dv = ((0.0 + -l) + 0.0 * c) + r;
+            *sv = ((0.0 + l) + 2.0 * c) + r;
+        }
+    }
+    for i in 0..nb {
+        let y = ya + i;
+        let rows = [refl(y as isize - 1, h) - dlo, y - dlo, refl(y as isize + 1, h) - dlo];
+        let d = rows.map(|r| &d_rows[r * w..(r + 1) * w]);
+        let s = rows.map(|r| &s_rows[r * w..(r + 1) * w]);
+        emit(i, d, s);
+    }
+}
+
+/// `out[x] = (((0 + k₀ t₀[x]) + k₁ t₁[x]) + …)`, the order of tap-by-tap accumulation into a
+/// zeroed row, in one sweep (the common widths 3 and 5 unrolled).
+fn accumulate_taps(out: &mut [f32], kern: &[f32], taps: &[&[f32]]) {
+    match (kern, taps) {
+        (&[k0, k1, k2, k3, k4], &[t0, t1, t2, t3, t4]) => {
+            for (((((o, &a), &b), &c), &d), &e) in out.iter_mut().zip(t0).zip(t1).zip(t2).zip(t3).zip(t4) {
+                *o = ((((0.0 + k0 * a) + k1 * b) + k2 * c) + k3 * d) + k4 * e;
+            }
+        }
+        (&[k0, k1, k2], &[t0, t1, t2]) => {
+            for (((o, &a), &b), &c) in out.iter_mut().zip(t0).zip(t1).zip(t2) {
+                *o = ((0.0 + k0 * a) + k1 * b) + k2 * c;
+            }
+        }
+        _ => {
+            out.fill(0.0);
+            for (&kj, t) in kern.iter().zip(taps) {
+                for (o, &v) in out.iter_mut().zip(*t) {
+                    *o += kj * v;
+                }
+            }
+        }
+    }
 }
 
 /// Removes `px` pixels from every border (xreg `crop_width`, 50 at full resolution; note §2

@@ -52,7 +52,7 @@
 use foramen_imaging::image::Image;
 use rayon::prelude::{IntoParallelIterator, IntoParallelRefIterator, ParallelIterator};
 
-use crate::preprocess::{SMOOTH_KERNEL_WIDTH, smoothed_gradients};
+use crate::preprocess::{SMOOTH_KERNEL_WIDTH, smoothed_gradients, smoothed_gradients_interleaved};
 
 /// xreg's lower bound on a patch's standard deviation.
 pub const STD_DEV_FLOOR: f64 = 1.0e-6;
@@ -144,17 +144,14 @@ enum Mode {
     Four,
 }
 
-/// Per-gradient-direction fixed-image data.
-#[derive(Clone, Debug)]
-struct FixedDir {
-    /// Gradient with masked pixels zeroed (`f_U`).
-    grad_u: Vec<f32>,
-    /// Per patch: mean over stats pixels.
-    mu: Vec<f64>,
-    /// Per patch: `1 / (σf · N_stats)` (0 for a patch without stats pixels).
-    inv: Vec<f64>,
-    /// Per patch: `Σ_U f − N_U μf` (only nonzero in [`Mode::Four`]).
-    cf: Vec<f64>,
+/// Per-patch fixed-image terms, lanes `(x, y)` (the two gradient directions side by side, so
+/// the per-patch arithmetic runs on both at once).
+#[derive(Clone, Copy, Debug, Default)]
+struct FixedPatch {
+    /// Mean over stats pixels.
+    mu: [f64; 2],
+    /// `1 / (σf · N_stats)` (0 for a patch without stats pixels).
+    inv: [f64; 2],
 }
 
 /// The patch gradient-NCC against one fixed image (see the module docs).
@@ -168,7 +165,12 @@ pub struct PatchGradNcc {
     mask: Option<Vec<f32>>,
     /// Fixed gradients (x, y), unmasked.
     fixed_grad: [Vec<f32>; 2],
-    dirs: [FixedDir; 2],
+    /// Fixed gradients `(x, y)` per pixel with masked pixels zeroed (`f_U`).
+    fixed_u: Vec<[f32; 2]>,
+    /// Per-patch fixed-image terms.
+    patches: Vec<FixedPatch>,
+    /// Per patch: `Σ_U f − N_U μf`, lanes `(x, y)` (only in [`Mode::Four`], else empty).
+    cf: Vec<[f64; 2]>,
     /// Per patch: number of unmasked pixels.
     n_unmasked: Vec<u32>,
     /// Per patch weight (`None` without a mask: all 1).
@@ -254,8 +256,8 @@ impl PatchGradNcc {
             Mode::Three
         };
         let stats_masked = mask_f.is_some() && config.use_mask_for_patch_stats;
-        let make_dir = |g: &Vec<f32>| -> FixedDir {
-            let per_patch: Vec<(f64, f64, f64)> = (0..n_patches)
+        let per_dir = |g: &Vec<f32>| -> Vec<(f64, f64, f64)> {
+            (0..n_patches)
                 .into_par_iter()
                 .map(|p| {
                     let (x0, y0) = (p % wp, p / wp);
@@ -279,19 +281,28 @@ impl PatchGradNcc {
                     };
                     (st.mean, inv, cf)
                 })
-                .collect();
-            let grad_u = match &mask_f {
-                None => g.clone(),
-                Some(m) => g.iter().zip(m).map(|(a, b)| a * b).collect(),
-            };
-            FixedDir {
-                grad_u,
-                mu: per_patch.iter().map(|t| t.0).collect(),
-                inv: per_patch.iter().map(|t| t.1).collect(),
-                cf: per_patch.iter().map(|t| t.2).collect(),
-            }
+                .collect()
         };
-        let dirs = [make_dir(&gx.pixels), make_dir(&gy.pixels)];
+        let (px, py) = (per_dir(&gx.pixels), per_dir(&gy.pixels));
+        let patches = px
+            .iter()
+            .zip(&py)
+            .map(|(a, b)| FixedPatch {
+                mu: [a.0, b.0],
+                inv: [a.1, b.1],
+            })
+            .collect();
+        let cf = if mode == Mode::Four {
+            px.iter().zip(&py).map(|(a, b)| [a.2, b.2]).collect()
+        } else {
+            Vec::new()
+        };
+        let fixed_u = (0..w * h)
+            .map(|i| {
+                let mk = mask_f.as_ref().map_or(1.0, |m| m[i]);
+                [gx.pixels[i] * mk, gy.pixels[i] * mk]
+            })
+            .collect();
         Ok(Self {
             config,
             width: w,
@@ -299,7 +310,9 @@ impl PatchGradNcc {
             mode,
             mask: mask_f,
             fixed_grad: [gx.pixels, gy.pixels],
-            dirs,
+            fixed_u,
+            patches,
+            cf,
             n_unmasked,
             weights,
             total_weight,
@@ -359,18 +372,16 @@ impl PatchGradNcc {
     #[must_use]
     pub fn cost(&self, moving: &Image) -> f64 {
         self.check_size(moving);
-        let (gx, gy) = smoothed_gradients(moving, self.config.smooth_kernel_width);
-        let g = [gx.pixels.as_slice(), gy.pixels.as_slice()];
+        let grads = smoothed_gradients_interleaved(moving, self.config.smooth_kernel_width);
+        let g = grads.as_slice();
         let d = 2 * self.config.patch_radius + 1;
         let hp = self.height - 2 * self.config.patch_radius;
         let bands = hp.div_ceil(d);
-        let sums: Vec<[f64; 2]> = (0..bands)
-            .into_par_iter()
-            .map(|b| match self.mode {
-                Mode::Three => self.band::<6>(b, g),
-                Mode::Four => self.band::<8>(b, g),
-            })
-            .collect();
+        let sums: Vec<[f64; 2]> = match (self.mode, self.weights.is_some()) {
+            (Mode::Three, false) => self.bands::<6, false>(bands, g),
+            (Mode::Three, true) => self.bands::<6, true>(bands, g),
+            (Mode::Four, _) => self.bands::<8, true>(bands, g),
+        };
         let mut acc = [0.0f64; 2];
         for s in &sums {
             acc[0] += s[0];
@@ -389,155 +400,169 @@ impl PatchGradNcc {
         movings.par_iter().map(|m| self.cost(m)).collect()
     }
 
-    /// Fills quantity row `y` (`W` entries of `NQ` lanes): per direction
-    /// `[s, s², m·f_U]` (`NQ = 6`) or `[m, m², m·f_U, m_U]` (`NQ = 8`).
-    fn fill_row<const NQ: usize>(&self, g: [&[f32]; 2], y: usize, out: &mut [[f64; NQ]]) {
+    /// Every band's weighted cost sums, in band order. Scratch rows are reused across the
+    /// bands one task runs; every entry is written before it is read, so reuse cannot change
+    /// a result.
+    fn bands<const NQ: usize, const WEIGHTED: bool>(&self, bands: usize, g: &[[f32; 2]]) -> Vec<[f64; 2]> {
         let w = self.width;
-        let half = NQ / 2;
-        let row = y * w..(y + 1) * w;
-        let fu = [&self.dirs[0].grad_u[row.clone()], &self.dirs[1].grad_u[row.clone()]];
-        let gr = [&g[0][row.clone()], &g[1][row.clone()]];
-        match (&self.mask, NQ) {
-            (None, _) => {
-                for (x, o) in out.iter_mut().enumerate() {
-                    for dir in 0..2 {
-                        let m = f64::from(gr[dir][x]);
-                        o[dir * half] = m;
-                        o[dir * half + 1] = m * m;
-                        o[dir * half + 2] = m * f64::from(fu[dir][x]);
-                    }
-                }
+        let d = 2 * self.config.patch_radius + 1;
+        (0..bands)
+            .into_par_iter()
+            .map_init(
+                || BandScratch::<NQ>::new(w, d),
+                |scratch, b| self.band::<NQ, WEIGHTED>(b, g, scratch),
+            )
+            .collect()
+    }
+
+    /// Quantity lanes of pixel `i`: `[s_x, s_y, s_x², s_y², m_x f_Ux, m_y f_Uy]` with `s = m`
+    /// (`s = m_U` with masked-only stats), and for `NQ = 8` also `[m_Ux, m_Uy]`.
+    #[inline(always)]
+    fn quantities<const NQ: usize, const WEIGHTED: bool>(&self, g: &[[f32; 2]], i: usize) -> [f64; NQ] {
+        let m = g[i].map(f64::from);
+        let fu = self.fixed_u[i];
+        let mut o = [0.0f64; NQ];
+        let s = match (&self.mask, NQ) {
+            (Some(mask), 6) if WEIGHTED => {
+                let mk = f64::from(mask[i]);
+                [m[0] * mk, m[1] * mk]
             }
-            (Some(mask), 6) => {
-                let mk = &mask[row];
-                for (x, o) in out.iter_mut().enumerate() {
-                    for dir in 0..2 {
-                        let m = f64::from(gr[dir][x]);
-                        let s = m * f64::from(mk[x]);
-                        o[dir * half] = s;
-                        o[dir * half + 1] = s * s;
-                        o[dir * half + 2] = m * f64::from(fu[dir][x]);
-                    }
-                }
-            }
-            (Some(mask), _) => {
-                let mk = &mask[row];
-                for (x, o) in out.iter_mut().enumerate() {
-                    for dir in 0..2 {
-                        let m = f64::from(gr[dir][x]);
-                        o[dir * half] = m;
-                        o[dir * half + 1] = m * m;
-                        o[dir * half + 2] = m * f64::from(fu[dir][x]);
-                        o[dir * half + 3] = m * f64::from(mk[x]);
-                    }
-                }
-            }
+            _ => m,
+        };
+        o[0] = s[0];
+        o[1] = s[1];
+        o[2] = s[0] * s[0];
+        o[3] = s[1] * s[1];
+        o[4] = m[0] * f64::from(fu[0]);
+        o[5] = m[1] * f64::from(fu[1]);
+        if NQ == 8
+            && WEIGHTED
+            && let Some(mask) = &self.mask
+        {
+            let mk = f64::from(mask[i]);
+            o[6] = m[0] * mk;
+            o[7] = m[1] * mk;
         }
+        o
     }
 
     /// Weighted cost sums `[Σ w c_x, Σ w c_y]` over output rows `b·D .. min((b+1)·D, H−2r)`.
-    fn band<const NQ: usize>(&self, b: usize, g: [&[f32]; 2]) -> [f64; 2] {
+    fn band<const NQ: usize, const WEIGHTED: bool>(
+        &self,
+        b: usize,
+        g: &[[f32; 2]],
+        scratch: &mut BandScratch<NQ>,
+    ) -> [f64; 2] {
         let (w, h) = (self.width, self.height);
         let r = self.config.patch_radius;
         let d = 2 * r + 1;
-        let (wp, hp) = (w - 2 * r, h - 2 * r);
+        let hp = h - 2 * r;
         let y0 = b * d;
         let yo_end = (y0 + d).min(hp);
         let blk_end = (y0 + d).min(h);
         let nrows = blk_end - y0;
-        let zero = [0.0f64; NQ];
+        let BandScratch {
+            suffix,
+            prefix,
+            vrow,
+            hs,
+        } = scratch;
 
-        // Vertical suffix sums within the block [y0, blk_end).
-        let mut suffix = vec![zero; nrows * w];
-        for (i, chunk) in suffix.chunks_exact_mut(w).enumerate() {
-            self.fill_row::<NQ>(g, y0 + i, chunk);
+        // Vertical suffix sums within the block [y0, blk_end), bottom row first.
+        let last = (nrows - 1) * w;
+        for (x, o) in suffix[last..last + w].iter_mut().enumerate() {
+            *o = self.quantities::<NQ, WEIGHTED>(g, (blk_end - 1) * w + x);
         }
         for i in (0..nrows - 1).rev() {
             let (lo, hi) = suffix.split_at_mut((i + 1) * w);
-            add_rows(&mut lo[i * w..], &hi[..w]);
+            let row = (y0 + i) * w;
+            for (x, (o, below)) in lo[i * w..].iter_mut().zip(&hi[..w]).enumerate() {
+                let q = self.quantities::<NQ, WEIGHTED>(g, row + x);
+                for l in 0..NQ {
+                    o[l] = q[l] + below[l];
+                }
+            }
         }
 
-        let mut prefix = vec![zero; w];
-        let mut qrow = vec![zero; w];
-        let mut vrow = vec![zero; w];
-        let mut hs = vec![zero; w];
-        let mut hpre = vec![zero; w];
-        let mut boxrow = vec![zero; wp];
         let mut acc = [0.0f64; 2];
-
         for yo in y0..yo_end {
             let i = yo - y0;
             let srow = &suffix[i * w..(i + 1) * w];
             if i == 0 {
+                prefix.fill([0.0; NQ]);
                 vrow.copy_from_slice(srow);
             } else {
-                self.fill_row::<NQ>(g, yo + d - 1, &mut qrow);
-                add_rows(&mut prefix, &qrow);
-                for ((v, s), p) in vrow.iter_mut().zip(srow).zip(&prefix) {
-                    for q in 0..NQ {
-                        v[q] = s[q] + p[q];
+                // The next block's prefix grows by row yo + D − 1.
+                let row = (yo + d - 1) * w;
+                for (x, ((v, s), p)) in vrow.iter_mut().zip(srow).zip(prefix.iter_mut()).enumerate() {
+                    let q = self.quantities::<NQ, WEIGHTED>(g, row + x);
+                    for l in 0..NQ {
+                        p[l] += q[l];
+                        v[l] = s[l] + p[l];
                     }
                 }
             }
-            horizontal_window_sums(&vrow, d, &mut hs, &mut hpre, &mut boxrow);
-            let s = self.row_costs::<NQ>(yo, &boxrow);
+            let s = self.row_costs::<NQ, WEIGHTED>(yo, vrow, hs);
             acc[0] += s[0];
             acc[1] += s[1];
         }
         acc
     }
 
-    /// Weighted costs of output row `yo` from its patches' box sums.
-    fn row_costs<const NQ: usize>(&self, yo: usize, boxrow: &[[f64; NQ]]) -> [f64; 2] {
+    /// Weighted costs of output row `yo` from the row `v` of vertical window sums: the
+    /// horizontal window sums of width `D` ([`window_sums`]), each turned into its patch's
+    /// cost as soon as it is formed.
+    fn row_costs<const NQ: usize, const WEIGHTED: bool>(
+        &self,
+        yo: usize,
+        v: &[[f64; NQ]],
+        hs: &mut [[f64; NQ]],
+    ) -> [f64; 2] {
         let r = self.config.patch_radius;
         let d = 2 * r + 1;
         let wp = self.width - 2 * r;
         let n_full = (d * d) as f64;
         let base = yo * wp;
-        let half = NQ / 2;
-        let stats_masked = self.mask.is_some() && self.config.use_mask_for_patch_stats;
+        let stats_masked = WEIGHTED && self.mask.is_some() && self.config.use_mask_for_patch_stats;
+        let full_inv_n = 1.0 / n_full;
+        let full_inv_n1 = 1.0 / (n_full - 1.0);
+        let patches = &self.patches[base..base + wp];
         let mut acc = [0.0f64; 2];
-        for (xo, bx) in boxrow.iter().enumerate() {
+        window_sums(v, d, wp, hs, |xo, bx| {
             let p = base + xo;
-            let wgt = match &self.weights {
-                None => 1.0,
-                Some(ws) => {
-                    if self.n_unmasked[p] == 0 {
-                        continue;
-                    }
-                    ws[p]
+            let (wgt, inv_n, inv_n1) = if WEIGHTED {
+                let nu = self.n_unmasked[p];
+                if nu == 0 {
+                    return;
                 }
-            };
-            let n = if stats_masked {
-                f64::from(self.n_unmasked[p])
+                let wgt = self.weights.as_ref().map_or(1.0, |ws| ws[p]);
+                if stats_masked {
+                    let n = f64::from(nu);
+                    (wgt, 1.0 / n, if n > 1.0 { 1.0 / (n - 1.0) } else { 0.0 })
+                } else {
+                    (wgt, full_inv_n, full_inv_n1)
+                }
             } else {
-                n_full
+                (1.0, full_inv_n, full_inv_n1)
             };
-            let inv_n = if n > 0.0 { 1.0 / n } else { 0.0 };
-            let inv_n1 = if n > 1.0 { 1.0 / (n - 1.0) } else { 0.0 };
-            // Both directions side by side (one packed sqrt and division).
+            let fp = &patches[xo];
             let mut num = [0.0f64; 2];
             let mut var = [0.0f64; 2];
-            let mut inv_f = [0.0f64; 2];
             for dir in 0..2 {
-                let fd = &self.dirs[dir];
-                let sm = bx[dir * half];
-                let sm2 = bx[dir * half + 1];
-                let smf = bx[dir * half + 2];
+                let (sm, sm2, smf) = (bx[dir], bx[2 + dir], bx[4 + dir]);
                 let mean = sm * inv_n;
                 var[dir] = ((sm2 - sm * mean) * inv_n1).max(0.0);
                 num[dir] = if NQ == 8 {
-                    smf - fd.mu[p] * bx[dir * half + 3] - mean * fd.cf[p]
+                    smf - fp.mu[dir] * bx[6 + dir] - mean * self.cf[p][dir]
                 } else {
-                    smf - fd.mu[p] * sm
+                    smf - fp.mu[dir] * sm
                 };
-                inv_f[dir] = fd.inv[p];
             }
             for dir in 0..2 {
                 let sigma = var[dir].sqrt().max(STD_DEV_FLOOR);
-                acc[dir] += wgt * (1.0 - num[dir] * inv_f[dir] / sigma);
+                acc[dir] += wgt * (1.0 - num[dir] * fp.inv[dir] / sigma);
             }
-        }
+        });
         acc
     }
 
@@ -646,28 +671,66 @@ fn patch_stats(
     }
 }
 
-fn add_rows<const NQ: usize>(dst: &mut [[f64; NQ]], src: &[[f64; NQ]]) {
-    for (a, b) in dst.iter_mut().zip(src) {
-        for q in 0..NQ {
-            a[q] += b[q];
+/// Scratch rows of one band task.
+struct BandScratch<const NQ: usize> {
+    /// Vertical suffix sums of the band's block, `D` rows of `W`.
+    suffix: Vec<[f64; NQ]>,
+    /// Vertical prefix sums of the next block.
+    prefix: Vec<[f64; NQ]>,
+    /// Vertical window sums of the current output row.
+    vrow: Vec<[f64; NQ]>,
+    /// Horizontal block suffix sums.
+    hs: Vec<[f64; NQ]>,
+}
+
+impl<const NQ: usize> BandScratch<NQ> {
+    fn new(w: usize, d: usize) -> Self {
+        let zero = [0.0f64; NQ];
+        Self {
+            suffix: vec![zero; d * w],
+            prefix: vec![zero; w],
+            vrow: vec![zero; w],
+            hs: vec![zero; w],
         }
     }
 }
 
-/// Window sums of width `d` along a row (`out[x] = Σ v[x..x+d]`), from suffix and prefix sums
-/// within blocks of `d` aligned at 0, so each sum adds only its own elements.
-fn horizontal_window_sums<const NQ: usize>(
+/// Calls `f(x, Σ v[x..x+d])` for `x = 0..n_out` in order (`n_out ≤ v.len() − d + 1`). Each
+/// window sum is a suffix sum of its block (blocks of `d` aligned at 0, stored in `suffix`)
+/// plus a prefix sum of the next block (accumulated on the fly), so it adds only its own
+/// elements.
+#[inline(always)]
+fn window_sums<const NQ: usize>(
     v: &[[f64; NQ]],
     d: usize,
+    n_out: usize,
     suffix: &mut [[f64; NQ]],
-    prefix: &mut [[f64; NQ]],
-    out: &mut [[f64; NQ]],
+    mut f: impl FnMut(usize, &[f64; NQ]),
 ) {
     let w = v.len();
-    let mut start = 0;
-    while start < w {
+    debug_assert!(n_out + d <= w + 1);
+    let nblk = n_out.div_ceil(d);
+    // Suffix sums within the blocks that hold a window start, right to left; two full blocks
+    // at a time (independent dependency chains).
+    let mut k = 0;
+    while k + 1 < nblk && (k + 2) * d <= w {
+        let (a, b) = (k * d, (k + 1) * d);
+        let (mut acc_a, mut acc_b) = (v[a + d - 1], v[b + d - 1]);
+        suffix[a + d - 1] = acc_a;
+        suffix[b + d - 1] = acc_b;
+        for j in (0..d - 1).rev() {
+            for q in 0..NQ {
+                acc_a[q] += v[a + j][q];
+                acc_b[q] += v[b + j][q];
+            }
+            suffix[a + j] = acc_a;
+            suffix[b + j] = acc_b;
+        }
+        k += 2;
+    }
+    for k in k..nblk {
+        let start = k * d;
         let end = (start + d).min(w);
-        // Suffix sums within the block, right to left.
         let mut acc = v[end - 1];
         suffix[end - 1] = acc;
         for x in (start..end - 1).rev() {
@@ -676,39 +739,35 @@ fn horizontal_window_sums<const NQ: usize>(
             }
             suffix[x] = acc;
         }
-        // Prefix sums within the block, left to right.
-        let mut acc = v[start];
-        prefix[start] = acc;
-        for x in start + 1..end {
-            for q in 0..NQ {
-                acc[q] += v[x][q];
-            }
-            prefix[x] = acc;
-        }
-        start = end;
     }
-    // out[x] = suffix[x] (+ prefix[x + d − 1] unless x starts a block).
-    let n_out = out.len();
-    let mut start = 0;
-    while start < n_out {
-        out[start] = suffix[start];
+    for k in 0..nblk {
+        let start = k * d;
         let end = (start + d).min(n_out);
-        for ((o, s), p) in out[start + 1..end]
-            .iter_mut()
-            .zip(&suffix[start + 1..end])
-            .zip(&prefix[start + d..end + d - 1])
-        {
-            for q in 0..NQ {
-                o[q] = s[q] + p[q];
-            }
+        f(start, &suffix[start]);
+        if end == start + 1 {
+            continue;
         }
-        start = end;
+        // Window x = start + j (j ≥ 1) is suffix[x] + Σ v[start + d .. start + d + j].
+        let next = &v[start + d..start + d + (end - start - 1)];
+        let mut pre = next[0];
+        for (j, (s, nv)) in suffix[start + 1..end].iter().zip(next).enumerate() {
+            if j > 0 {
+                for q in 0..NQ {
+                    pre[q] += nv[q];
+                }
+            }
+            let mut o = [0.0f64; NQ];
+            for q in 0..NQ {
+                o[q] = s[q] + pre[q];
+            }
+            f(start + 1 + j, &o);
+        }
     }
 }
 
 #[cfg(test)]
 mod tests {
-    use super::horizontal_window_sums;
+    use super::window_sums;
 
     #[test]
     fn window_sums_match_naive() {
@@ -716,9 +775,8 @@ mod tests {
             for d in 1..=w {
                 let v: Vec<[f64; 1]> = (0..w).map(|i| [(i * 7 % 5) as f64 - 1.5]).collect();
                 let mut s = vec![[0.0]; w];
-                let mut p = vec![[0.0]; w];
-                let mut o = vec![[0.0]; w - d + 1];
-                horizontal_window_sums(&v, d, &mut s, &mut p, &mut o);
+                let mut o = vec![[f64::NAN]; w - d + 1];
+                window_sums(&v, d, o.len(), &mut s, |x, b| o[x] = *b);
                 for x in 0..=w - d {
                     let naive: f64 = v[x..x + d].iter().map(|a| a[0]).sum();
                     assert!((o[x][0] - naive).abs() < 1e-12, "w={w} d={d} x={x}");

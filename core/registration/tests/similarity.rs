@@ -4,7 +4,8 @@
 use foramen_imaging::image::Image;
 use foramen_registration::preprocess::{
     Pyramid, crop_border, discrete_gaussian, downsample, downsampled_len, gaussian_blur, itk_discrete_gaussian_kernel,
-    log_transform, log_transform_with_i0, opencv_gaussian_kernel, smoothed_gradients, sobel_x, sobel_y,
+    log_transform, log_transform_with_i0, opencv_gaussian_kernel, smoothed_gradients, smoothed_gradients_interleaved,
+    sobel_x, sobel_y,
 };
 use foramen_registration::similarity::{PatchGradNcc, PatchGradNccConfig, SimilarityError, patch_radius_for_ds};
 use proptest::prelude::*;
@@ -253,13 +254,24 @@ fn sobel_of_ramp_is_eight_times_slope() {
 
 #[test]
 fn fused_gradients_equal_separate_passes() {
-    for (w, h, seed) in [(37usize, 29usize, 1u64), (3, 2, 2), (1, 5, 3), (64, 1, 4)] {
+    // Heights above 32 cross the fused pass's row bands.
+    for (w, h, seed) in [
+        (37usize, 29usize, 1u64),
+        (3, 2, 2),
+        (1, 5, 3),
+        (64, 1, 4),
+        (19, 33, 5),
+        (23, 97, 6),
+    ] {
         let img = random_image(w, h, seed);
         for k in [0usize, 3, 5] {
             let (gx, gy) = smoothed_gradients(&img, k);
             let b = gaussian_blur(&img, k);
             assert_eq!(gx, sobel_x(&b), "{w}x{h} k={k}");
             assert_eq!(gy, sobel_y(&b), "{w}x{h} k={k}");
+            let gi = smoothed_gradients_interleaved(&img, k);
+            let split: (Vec<f32>, Vec<f32>) = gi.iter().map(|g| (g[0], g[1])).unzip();
+            assert_eq!((split.0, split.1), (gx.pixels, gy.pixels), "{w}x{h} k={k}");
         }
     }
 }
