@@ -597,6 +597,18 @@ pub fn render(geometry: &CarmGeometry, objects: &[DrrObject<'_>], settings: &Drr
 /// If `settings.step_mm` is not finite and positive.
 #[must_use]
 pub fn render_batch(requests: &[DrrRequest<'_>], settings: &DrrSettings) -> Vec<Image> {
+    let mut images = Vec::new();
+    render_batch_into(requests, settings, &mut images);
+    images
+}
+
+/// [`render_batch`] into `images`, reusing its buffers (for a caller that renders batches of
+/// the same sizes repeatedly, such as one registration's generations): on return it holds one
+/// image per request, each zeroed and rendered exactly as [`render_batch`] renders it.
+///
+/// # Panics
+/// If `settings.step_mm` is not finite and positive.
+pub fn render_batch_into(requests: &[DrrRequest<'_>], settings: &DrrSettings, images: &mut Vec<Image>) {
     let step = settings.step_mm;
     assert!(
         step.is_finite() && step > 0.0,
@@ -608,10 +620,16 @@ pub fn render_batch(requests: &[DrrRequest<'_>], settings: &DrrSettings) -> Vec<
         .par_iter()
         .map(|r| r.objects.iter().map(|o| Object::new(o, r.geometry)).collect())
         .collect();
-    let mut images: Vec<Image> = requests
-        .iter()
-        .map(|r| Image::zeros(r.geometry.width, r.geometry.height))
-        .collect();
+    images.truncate(requests.len());
+    for (image, r) in images.iter_mut().zip(requests) {
+        image.width = r.geometry.width;
+        image.height = r.geometry.height;
+        image.pixels.clear();
+        image.pixels.resize(r.geometry.width * r.geometry.height, 0.0);
+    }
+    for r in &requests[images.len()..] {
+        images.push(Image::zeros(r.geometry.width, r.geometry.height));
+    }
 
     // One task per image row, over all the images: disjoint outputs, each pixel on its own.
     let mut rows: Vec<(usize, usize, &mut [f32])> = Vec::new();
@@ -627,7 +645,6 @@ pub fn render_batch(requests: &[DrrRequest<'_>], settings: &DrrSettings) -> Vec<
     rows.into_par_iter().for_each(|(ri, v, row)| {
         render_row(requests[ri].geometry, &setups[ri], v, row, step);
     });
-    images
 }
 
 /// One object prepared for one view.

@@ -3,7 +3,7 @@
 //! reference, summing objects, batching, and bit-identity for any thread count.
 
 use foramen_geometry::{Carm, Ct, Point, Pose, Voxel};
-use foramen_imaging::drr::{DrrObject, DrrRequest, DrrSettings, render, render_batch};
+use foramen_imaging::drr::{DrrObject, DrrRequest, DrrSettings, render, render_batch, render_batch_into};
 use foramen_imaging::{CarmGeometry, Image, Volume};
 use nalgebra::{UnitQuaternion, Vector3};
 
@@ -356,6 +356,36 @@ fn a_batch_equals_one_by_one_and_is_bit_identical_for_any_thread_count() {
             "{threads} threads, one image"
         );
     }
+}
+
+#[test]
+fn rendering_into_reused_buffers_equals_a_fresh_batch() {
+    let (views, a, b, poses) = batch_case();
+    let s = settings(0.6);
+    let objects: Vec<[DrrObject<'_>; 2]> = poses
+        .iter()
+        .map(|p| [DrrObject::new(&a, p[0]), DrrObject::new(&b, p[1])])
+        .collect();
+    let requests: Vec<DrrRequest<'_>> = objects
+        .iter()
+        .enumerate()
+        .map(|(i, o)| DrrRequest {
+            geometry: &views[i % 2],
+            objects: o,
+        })
+        .collect();
+    let fresh = render_batch(&requests, &s);
+    // Stale buffers: too many, wrong sizes, NaN contents; then too few.
+    let mut images = vec![Image::from_pixels(3, 2, vec![f32::NAN; 6]).unwrap(); requests.len() + 2];
+    render_batch_into(&requests, &s, &mut images);
+    assert_eq!(images, fresh);
+    assert!(bits(&images) == bits(&fresh));
+    images.truncate(1);
+    images[0].pixels.fill(f32::NAN);
+    render_batch_into(&requests, &s, &mut images);
+    assert!(bits(&images) == bits(&fresh));
+    render_batch_into(&[], &s, &mut images);
+    assert!(images.is_empty());
 }
 
 #[test]

@@ -39,10 +39,11 @@
 
 use foramen_geometry::{Carm, CarmView, Point, Pose};
 use foramen_imaging::camera::CarmGeometry;
-use foramen_imaging::drr::{DrrObject, DrrRequest, DrrSettings, render_batch};
+use foramen_imaging::drr::{DrrObject, DrrRequest, DrrSettings, render_batch, render_batch_into};
 use foramen_imaging::image::Image;
-use rayon::prelude::{IndexedParallelIterator, IntoParallelRefIterator, ParallelIterator};
+use rayon::prelude::{IndexedParallelIterator, IntoParallelRefMutIterator, ParallelIterator};
 use serde::{Deserialize, Serialize};
+use std::sync::{Mutex, PoisonError};
 
 use crate::cmaes::{self, CmaesError, CmaesResult, CmaesSettings, StopReason};
 use crate::preprocess::SMOOTH_KERNEL_WIDTH;
@@ -345,6 +346,9 @@ pub struct Problem<'a> {
     pivots: Vec<Point<Carm>>,
     prior: Option<Prior>,
     drr: DrrSettings,
+    /// The DRR buffers of the last [`Problem::costs`] batch, reused by the next one (taken
+    /// out while a batch runs; a concurrent batch finds it empty and allocates its own).
+    images: Mutex<Vec<Image>>,
 }
 
 impl<'a> Problem<'a> {
@@ -391,6 +395,7 @@ impl<'a> Problem<'a> {
             pivots,
             prior,
             drr,
+            images: Mutex::new(Vec::new()),
         })
     }
 
@@ -441,15 +446,19 @@ impl<'a> Problem<'a> {
                 objects: objs,
             })
             .collect();
-        let mut images = render_batch(&requests, &self.drr);
-        for (i, img) in images.iter_mut().enumerate() {
-            self.shots[i % ns].add_background(img);
-        }
+        // A poisoned lock only means another batch panicked; the buffers are overwritten anyway.
+        let mut images = std::mem::take(&mut *self.images.lock().unwrap_or_else(PoisonError::into_inner));
+        render_batch_into(&requests, &self.drr, &mut images);
         let sims: Vec<f64> = images
-            .par_iter()
+            .par_iter_mut()
             .enumerate()
-            .map(|(i, img)| self.shots[i % ns].metric.cost(img))
+            .map(|(i, img)| {
+                let shot = &self.shots[i % ns];
+                shot.add_background(img);
+                shot.metric.cost(img)
+            })
             .collect();
+        *self.images.lock().unwrap_or_else(PoisonError::into_inner) = images;
         deltas
             .iter()
             .enumerate()
