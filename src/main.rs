@@ -4,6 +4,7 @@
 //! report. Later subcommands (replay, registration, calibration, planning) join it here.
 #![forbid(unsafe_code)]
 
+mod peak_memory;
 mod register_cmd;
 mod study_cmd;
 

@@ -174,6 +174,9 @@ pub struct ResultFile {
     pub runs: Vec<RunMetrics>,
     /// Total wall time (s).
     pub seconds: f64,
+    /// Peak resident memory of the process (bytes; `VmHWM`, Linux only).
+    #[serde(default)]
+    pub peak_resident_bytes: Option<u64>,
 }
 
 fn raw<A: foramen_geometry::Frame, B: foramen_geometry::Frame>(p: &Pose<A, B>) -> [f64; 7] {
@@ -271,6 +274,7 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
         vertebrae: Vec::new(),
         runs: Vec::new(),
         seconds: 0.0,
+        peak_resident_bytes: None,
     };
 
     // Device: per view, its configurations in order.
@@ -456,12 +460,14 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
         anatomy_keep = Some(anatomy);
     }
     result.seconds = t_all.elapsed().as_secs_f64();
+    result.peak_resident_bytes = crate::peak_memory::peak_resident_bytes();
     let out = args.out.clone().unwrap_or_else(|| l.base.join("result.json"));
     let text = serde_json::to_string_pretty(&result).map_err(|e| e.to_string())?;
     std::fs::write(&out, text).map_err(|e| format!("{}: {e}", out.display()))?;
     println!(
-        "registration: {:.1} s; result written to {}",
+        "registration: {:.1} s, peak resident memory {}; result written to {}",
         result.seconds,
+        crate::peak_memory::describe_peak(),
         out.display()
     );
     for r in &result.runs {

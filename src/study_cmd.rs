@@ -311,9 +311,10 @@ fn run(args: &StudyArgs) -> Result<ExitCode, StudyError> {
     };
     let s = write_outputs(&rows, &args.out, &name)?;
     println!(
-        "study time: {:.1} s for {} trials",
+        "study time: {:.1} s for {} trials, peak resident memory {}",
         t0.elapsed().as_secs_f64(),
-        mine.len()
+        mine.len(),
+        crate::peak_memory::describe_peak()
     );
     Ok(finish(&s, args))
 }
