@@ -10,6 +10,8 @@
 //! * `drr/vertebra_384`: a 114 × 85 × 16 crop (about 80 × 60 × 40 mm) at the same place and
 //!   resolution.
 //! * `drr/batch_8x2_vertebra_384`: 8 poses × 2 views of the crop in one `render_batch` call.
+//! * `drr/device_oblique_384`: the default injector model (`DeviceDesign::default()`, default
+//!   raster), 600 mm from the source, turned 50° about x and 35° about y, 384².
 //!
 //! The real example CT (DiffDRR's, `FORAMEN_CT_DIR` or `.cache/diffdrr/example-ct` at the
 //! workspace root; skipped with a notice when absent), HU → μ by `HuToMu::default()`:
@@ -35,9 +37,10 @@ use std::hint::black_box;
 use std::path::{Path, PathBuf};
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use foramen_geometry::{Carm, Ct, Point, Pose};
+use foramen_geometry::{Carm, Ct, Device, Point, Pose};
 use foramen_imaging::CarmGeometry;
 use foramen_imaging::Volume;
+use foramen_imaging::device::{DeviceDesign, RasterSettings};
 use foramen_imaging::drr::{DrrObject, DrrRequest, DrrSettings, PreparedVolume, render, render_batch};
 use foramen_imaging::labels::{HuToMu, LabelTable, LabelVolume, ObjectVolume, extract_objects};
 use foramen_imaging::nifti::read_nifti;
@@ -153,6 +156,27 @@ fn bench(c: &mut Criterion) {
         b.iter(|| black_box(render_batch(black_box(&requests), &settings)))
     });
     drop((full, full_p));
+
+    // The injector model (the study's device, default raster), turned 50° and 35° off the
+    // view axis so that its rays cross it obliquely.
+    let device = DeviceDesign::default()
+        .build(&RasterSettings::default())
+        .expect("default device");
+    let device_p = PreparedVolume::new(&device.volume);
+    let ext = device.volume.extent_mm();
+    let centre = device
+        .volume
+        .frame_from_voxel
+        .transform_point(&Point::new(ext[0] / 2.0, ext[1] / 2.0, ext[2] / 2.0))
+        .coords
+        .coords;
+    let r = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), 50f64.to_radians())
+        * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), 35f64.to_radians());
+    let device_pose: Pose<Carm, Device> = Pose::from_parts(Vector3::new(0.0, 0.0, 600.0) - r * centre, r);
+    let objects = [DrrObject::prepared(&device_p, device_pose)];
+    group.bench_function("device_oblique_384", |b| {
+        b.iter(|| black_box(render(&g, black_box(&objects), &settings)))
+    });
 
     if let Some((mu, crops)) = example_ct() {
         let mu_p = PreparedVolume::new(&mu);

@@ -85,7 +85,10 @@
 //!      not traced;
 //!   2. *ray ends*: along the axis a ray moves fastest on, the extent of the live cells in
 //!      the cell columns that it crosses bounds its live samples (turned into sample indices
-//!      with a margin of one sample for rounding);
+//!      with a margin of one sample for rounding); a ray that crosses more column blocks
+//!      than a quarter of its samples (plus 8), as oblique rays through the device model
+//!      do, skips this look-up and is marched whole (wider is exact; this look-up had been
+//!      21% of a device registration's time under `perf`);
 //!   3. *inside*: per cell the Chebyshev distance `D` to the nearest live cell (capped at 16);
 //!      from a dead cell the next `⌊(D − 1) · 2³² / max|Δ|⌋` samples (`Δ` the fixed-point
 //!      increment) stay within `D − 1` cells on every axis, so they are jumped over.
@@ -200,6 +203,10 @@ struct Bricks {
 
 /// Block width of [`Columns`] along its first axis.
 const COLUMN_BLOCK: usize = 8;
+
+/// [`live_span`] looks up at most one column block per this many samples of the ray (plus 8);
+/// a ray that crosses more columns is marched whole (with the distance skips).
+const LIVE_SPAN_SAMPLES_PER_LOOKUP: usize = 4;
 
 /// For one axis `a`, over the cell columns along it (indexed by the two other axes `b < c`,
 /// `b` in blocks of [`COLUMN_BLOCK`]): the smallest and largest `a` of a live cell in the
@@ -1181,7 +1188,15 @@ fn live_span(columns: &[Columns; 3], ray: &Ray) -> Option<(usize, usize)> {
         1 => (0, 2),
         _ => (0, 1),
     };
-    let (lo, hi) = columns[a].extent(cells(b), cells(c))?;
+    let (cb, cc) = (cells(b), cells(c));
+    // Looking up many columns can cost more than marching the dead cells with the distance
+    // skips: then the whole ray is the span (wider is always exact, its extra samples are
+    // dead or skipped).
+    let lookups = (cc.1 - cc.0 + 1) * (cb.1 / COLUMN_BLOCK - cb.0 / COLUMN_BLOCK + 1);
+    if lookups > ray.n / LIVE_SPAN_SAMPLES_PER_LOOKUP + 8 {
+        return Some((0, last));
+    }
+    let (lo, hi) = columns[a].extent(cb, cc)?;
     // Samples with cell `a` in `lo..=hi`: positions in `[lo · 2³², (hi + 1) · 2³²)`.
     // Exact integers in f64 (cells < 2²⁰, see `skip_data`); the quotients are within a hair
     // of the exact ones, and the conversions below truncate after widening by one sample.

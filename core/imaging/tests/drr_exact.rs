@@ -249,6 +249,16 @@ fn sparse_volumes_match_the_plain_march() {
         let pose = Pose::from_parts(Vector3::new(0.5, -0.25, 450.0) - r * centre, r);
         check(&g, &[(&vol, pose)], 0.6, "axis-aligned");
     }
+    // Oblique views whose rays cross many cell columns (there the live span is not looked
+    // up and the whole ray is marched with the distance skips).
+    for (ax, ay) in [(0.87, 0.61), (1.2, -0.9), (0.3, 1.3)] {
+        let r = (r_vox * rot([1.0, 0.0, 0.0], ax) * rot([0.0, 1.0, 0.0], ay)).inverse();
+        let pose = Pose::from_parts(Vector3::new(-1.0, 0.5, 420.0) - r * centre, r);
+        for step in [0.6, 2.5] {
+            let lit = check(&g, &[(&vol, pose)], step, &format!("oblique {ax} {ay}, step {step}"));
+            assert!(lit > 100, "only {lit} pixels lit");
+        }
+    }
 }
 
 #[test]
