@@ -46,7 +46,10 @@
 //! (a plain SAT difference `A − B − C + D` leaves rounding residue there, which the
 //! `σ ≥ 1e-6` clamp would amplify in zero-gradient DRR background). Output rows are split
 //! into fixed bands of `D` rows that run in parallel and reduce in band order, so the result
-//! does not depend on the thread count.
+//! does not depend on the thread count. The moving image's gradients come interleaved per
+//! pixel (`[gx, gy]`, [`crate::preprocess::smoothed_gradients_interleaved`]), all box-sum
+//! lanes hold both directions side by side, each task reuses its scratch rows across bands,
+//! and each horizontal window sum is turned into its patch's cost as soon as it is formed.
 //! [`PatchGradNcc::reference_cost`] is the direct per-patch loop for checking it.
 
 use foramen_imaging::image::Image;
