@@ -5,6 +5,7 @@
 #![forbid(unsafe_code)]
 
 mod drr_cmd;
+mod peak_memory;
 mod register_cmd;
 mod study_cmd;
 
