@@ -76,6 +76,27 @@ pub struct RobotSetup {
     pub rb_from_ct: RawPose<RobotBase, Ct>,
 }
 
+/// Where [`RobotSetup::prone`] puts the targets' centroid in the robot base frame (mm): the
+/// region the simulated procedure's targets occupy (`sim/world`).
+pub const PRONE_TARGET_RB: [f64; 3] = [-700.0, -165.0, 150.0];
+
+impl RobotSetup {
+    /// The simulated procedure's set-up (`sim/world`): a prone patient with CT left along −x,
+    /// posterior along +z and superior along +y of the robot base, translated so that
+    /// `centroid_ct` (LPS mm) lands at [`PRONE_TARGET_RB`].
+    #[must_use]
+    pub fn prone(model: RobotModel, centroid_ct: [f64; 3]) -> Self {
+        use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
+        let m = Matrix3::new(-1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 1.0, 0.0);
+        let q = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(m));
+        let t = Vector3::from(PRONE_TARGET_RB) - q * Vector3::from(centroid_ct);
+        Self {
+            model,
+            rb_from_ct: RawPose::new([t.x, t.y, t.z], [q.w, q.i, q.j, q.k]),
+        }
+    }
+}
+
 /// The needle.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
