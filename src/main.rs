@@ -4,6 +4,7 @@
 //! report. Later subcommands (replay, registration, calibration, planning) join it here.
 #![forbid(unsafe_code)]
 
+mod plan_cmd;
 mod register_cmd;
 mod study_cmd;
 
@@ -59,6 +60,11 @@ enum Cmd {
     /// Register C-arm images to the CT and the device model (a documented JSON problem →
     /// JSON result with poses, quality metrics and timings; `--overlay` draws the outlines).
     Register(register_cmd::RegisterArgs),
+    /// Check an injection plan against its CT, or exchange it with 3D Slicer.
+    Plan {
+        #[command(subcommand)]
+        command: plan_cmd::PlanCmd,
+    },
 }
 
 #[derive(Subcommand, Debug)]
@@ -152,6 +158,7 @@ fn main() -> ExitCode {
         Cmd::Replay { log } => replay_cmd(&log),
         Cmd::Study(args) => study_cmd::study_cmd(&args),
         Cmd::Register(args) => register_cmd::register_cmd(&args),
+        Cmd::Plan { command } => plan_cmd::plan_cmd(&command),
         Cmd::Log {
             command: LogCmd::Inspect { log },
         } => inspect_cmd(&log),

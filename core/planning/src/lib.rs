@@ -7,6 +7,7 @@
 #![forbid(unsafe_code)]
 
 pub mod check;
+pub mod construct;
 pub mod edt;
 pub mod plan;
 pub mod polytope;

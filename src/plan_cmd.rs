@@ -1,0 +1,208 @@
+//! `foramen plan …`: check a plan against its CT, and exchange it with 3D Slicer
+//! (docs/planning.md).
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use foramen_controller::config::ControllerConfig;
+use foramen_controller::kinematics::RobotModel;
+use foramen_imaging::labels::{LabelTable, LabelVolume};
+use foramen_imaging::nifti::read_nifti;
+use foramen_planning::slicer::{self, CoordinateSystem};
+use foramen_planning::{Anatomy, CheckConfig, PlanFile, check_plan};
+
+/// `foramen plan` subcommands.
+#[derive(clap::Subcommand, Debug)]
+pub enum PlanCmd {
+    /// Check every target: inside its safety zone, path clear of bone, needle long enough,
+    /// start and target poses reachable. Prints a table; exits non-zero when a check fails.
+    Check(CheckArgs),
+    /// Write the plan's trajectories (Line) and zones (ClosedCurve) as Slicer Markups JSON.
+    ExportSlicer {
+        /// The plan.
+        plan: PathBuf,
+        /// The `.mrk.json` to write.
+        out: PathBuf,
+        /// Store RAS coordinates (default LPS).
+        #[arg(long)]
+        ras: bool,
+    },
+    /// Replace the plan's trajectories and zones with those of a Slicer Markups JSON file
+    /// (matched by label) and write the updated plan.
+    ImportSlicer {
+        /// The plan.
+        plan: PathBuf,
+        /// The `.mrk.json` to read.
+        markups: PathBuf,
+        /// The plan to write.
+        out: PathBuf,
+    },
+}
+
+/// Arguments of `foramen plan check`.
+#[derive(clap::Args, Debug)]
+pub struct CheckArgs {
+    /// The plan (JSON).
+    plan: PathBuf,
+    /// Folder holding `cxr.nii.gz`, `mask.nii.gz` and `structures.csv` (default: the example CT
+    /// cache, or `$FORAMEN_CT_DIR`).
+    #[arg(long)]
+    ct_dir: Option<PathBuf>,
+    /// The CT volume (default: `<ct-dir>/cxr.nii.gz`).
+    #[arg(long)]
+    ct: Option<PathBuf>,
+    /// The segmentation (default: `<ct-dir>/mask.nii.gz`).
+    #[arg(long)]
+    labels: Option<PathBuf>,
+    /// The label names table (default: `<ct-dir>/structures.csv`).
+    #[arg(long)]
+    structures: Option<PathBuf>,
+    /// Also count CT voxels at or above this HU as bone.
+    #[arg(long)]
+    bone_hu: Option<f64>,
+    /// Length before the target not held to the clearance margin (mm).
+    #[arg(long, default_value_t = 10.0)]
+    tip_allowance_mm: f64,
+}
+
+/// Runs a `foramen plan` subcommand.
+pub fn plan_cmd(cmd: &PlanCmd) -> ExitCode {
+    let r = match cmd {
+        PlanCmd::Check(args) => check(args),
+        PlanCmd::ExportSlicer { plan, out, ras } => export(plan, out, *ras),
+        PlanCmd::ImportSlicer { plan, markups, out } => import(plan, markups, out),
+    };
+    match r {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("foramen plan: {e}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn export(plan: &Path, out: &Path, ras: bool) -> Result<ExitCode, String> {
+    let p = PlanFile::load(plan).map_err(|e| e.to_string())?;
+    let cs = if ras {
+        CoordinateSystem::Ras
+    } else {
+        CoordinateSystem::Lps
+    };
+    let text = slicer::write_markups_json(&slicer::plan_to_markups(&p), cs);
+    std::fs::write(out, text).map_err(|e| format!("{}: {e}", out.display()))?;
+    println!("wrote {} ({} targets)", out.display(), p.targets.len());
+    Ok(ExitCode::SUCCESS)
+}
+
+fn import(plan: &Path, markups: &Path, out: &Path) -> Result<ExitCode, String> {
+    let mut p = PlanFile::load(plan).map_err(|e| e.to_string())?;
+    let origin = markups.display().to_string();
+    let text = std::fs::read_to_string(markups).map_err(|e| format!("{origin}: {e}"))?;
+    let m = slicer::read_markups_json(&text, &origin).map_err(|e| e.to_string())?;
+    let updated = slicer::apply_markups(&mut p, &m, &origin).map_err(|e| e.to_string())?;
+    p.save(out).map_err(|e| e.to_string())?;
+    println!("wrote {}: updated {}", out.display(), updated.join(", "));
+    Ok(ExitCode::SUCCESS)
+}
+
+fn check(args: &CheckArgs) -> Result<ExitCode, String> {
+    let plan = PlanFile::load(&args.plan).map_err(|e| e.to_string())?;
+    let dir = args
+        .ct_dir
+        .clone()
+        .unwrap_or_else(foramen_study::anatomy::default_ct_dir);
+    let ct_path = args.ct.clone().unwrap_or_else(|| dir.join("cxr.nii.gz"));
+    let labels_path = args.labels.clone().unwrap_or_else(|| dir.join("mask.nii.gz"));
+    let table_path = args.structures.clone().unwrap_or_else(|| dir.join("structures.csv"));
+    let ct = read_nifti(&ct_path).map_err(|e| format!("{}: {e}", ct_path.display()))?;
+    plan.check_ct(&ct_path, ct.dims, ct.spacing)
+        .map_err(|e| e.to_string())?;
+    let table = LabelTable::read_csv(&table_path).map_err(|e| e.to_string())?;
+    let labels = LabelVolume::read_nifti(&labels_path)
+        .map_err(|e| e.to_string())?
+        .with_table(table);
+    labels
+        .check_same_grid(&ct)
+        .map_err(|e| format!("{}: {e}", labels_path.display()))?;
+    let controller = match plan.robot.model {
+        RobotModel::Ur10 => ControllerConfig::ur10(),
+        RobotModel::Ur10e => ControllerConfig::ur10e(),
+    };
+    let mut cfg = CheckConfig::from_controller(&controller);
+    cfg.bone_hu = args.bone_hu;
+    cfg.tip_allowance_mm = args.tip_allowance_mm;
+    let anatomy = Anatomy {
+        labels: &labels,
+        ct: Some(&ct),
+    };
+    let reports = check_plan(&plan, &anatomy, &cfg, &controller)?;
+    println!(
+        "plan {} on {} ({} targets); clearance ≥ {:.1} mm up to {:.1} mm before the target, zone margin {:.1} mm, needle margin {:.1} mm",
+        args.plan.display(),
+        plan.ct.file,
+        reports.len(),
+        cfg.min_clearance_mm,
+        cfg.tip_allowance_mm,
+        cfg.zone_margin_mm,
+        cfg.needle_length_margin_mm
+    );
+    println!(
+        "{:<14} {:>9} {:>10} {:>8} {:<16} {:>9} {:>8} {:>8} {:>8} {:>10} {:>10}  result",
+        "target",
+        "zone mm",
+        "clear mm",
+        "at mm",
+        "nearest bone",
+        "tip clr",
+        "path mm",
+        "skin mm",
+        "needle",
+        "start jnt°",
+        "target jnt°"
+    );
+    let mut failed = 0;
+    for r in &reports {
+        let c = &r.clearance;
+        let clear = if c.at_least {
+            format!("≥{:.2}", c.min_mm)
+        } else {
+            format!("{:.2}", c.min_mm)
+        };
+        let jm = |k: usize| {
+            r.reach[k].joint_margin.map_or("unreach".to_string(), |(j, m)| {
+                format!("{:.1} (j{})", m.to_degrees(), j + 1)
+            })
+        };
+        println!(
+            "{:<14} {:>9.2} {:>10} {:>8.1} {:<16} {:>9.2} {:>8.1} {:>8} {:>4.0}/{:<3.0} {:>10} {:>10}  {}",
+            r.label,
+            r.zone_depth_mm,
+            clear,
+            c.depth_mm,
+            r.structure,
+            r.target_clearance_mm,
+            r.path_mm,
+            r.skin_depth_mm.map_or("-".to_string(), |d| format!("{d:.1}")),
+            r.needle_mm,
+            r.needle_needed_mm,
+            jm(0),
+            jm(1),
+            if r.passed() { "ok" } else { "FAIL" }
+        );
+        if !r.passed() {
+            failed += 1;
+        }
+    }
+    for r in &reports {
+        for f in &r.failures {
+            println!("FAIL {f}");
+        }
+    }
+    if failed == 0 {
+        println!("all {} targets pass", reports.len());
+        Ok(ExitCode::SUCCESS)
+    } else {
+        println!("{failed} of {} targets fail", reports.len());
+        Ok(ExitCode::from(1))
+    }
+}
