@@ -9,10 +9,11 @@
 //!   design; the last `tip_allowance_mm` are therefore not held to the margin (the clearance at
 //!   the target itself is reported for review). Bone is the union of the segmentation's labels in
 //!   the `vertebrae`, `ribs` and `skeleton` groups (optionally also CT voxels above a HU
-//!   threshold). The clearance is the distance from the path to the nearest bone voxel centre:
-//!   an exact Euclidean distance transform ([`crate::edt`]) of the bone mask on the CT grid,
-//!   cropped to the path's bounding box plus `crop_margin_mm`, trilinearly interpolated at
-//!   samples every `step_mm` along the path. Bone outside the crop is at least
+//!   threshold). The clearance is the distance from the path to the nearest bone voxel centre,
+//!   less half the voxel diagonal (so that it never exceeds the distance to the bone voxels'
+//!   cubes: conservative): an exact Euclidean distance transform ([`crate::edt`]) of the bone
+//!   mask on the CT grid, cropped to the path's bounding box plus `crop_margin_mm`, trilinearly
+//!   interpolated at samples every `step_mm` along the path. Bone outside the crop is at least
 //!   `crop_margin_mm` away, so a clearance that large is reported as "≥ crop margin";
 //! * **needle length**: the needle must reach the target from the skin with
 //!   `needle_length_margin_mm` to spare: `length ≥ max(entry→target, skin→target) + margin`,
@@ -120,7 +121,8 @@ pub struct BoneField {
 /// The clearance of one path.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Clearance {
-    /// Smallest clearance (mm); at most [`BoneField::valid_up_to_mm`].
+    /// Smallest clearance (mm), conservative ([`BoneField::distance_at`]); when `at_least`,
+    /// the crop margin less half a voxel diagonal.
     pub min_mm: f64,
     /// True when no bone lies within the crop margin (the clearance is at least `min_mm`).
     pub at_least: bool,
@@ -205,10 +207,24 @@ impl BoneField {
         [0, 1, 2].map(|a| v.coords[a] / self.spacing[a] - self.lo[a] as f64)
     }
 
-    /// Distance to bone at `p` (mm), trilinear between voxel centres, capped at
-    /// [`BoneField::valid_up_to_mm`]; points off the crop get the cap.
+    /// Half the voxel diagonal (mm): how far a bone voxel's cube reaches beyond its centre.
+    #[must_use]
+    pub fn half_diagonal_mm(&self) -> f64 {
+        0.5 * self.spacing.iter().map(|s| s * s).sum::<f64>().sqrt()
+    }
+
+    /// Conservative distance to bone at `p` (mm): [`BoneField::centre_distance_at`] less half
+    /// the voxel diagonal (so never more than the distance to the bone voxels' cubes), at
+    /// least 0.
     #[must_use]
     pub fn distance_at(&self, p: &Point<Ct>) -> f64 {
+        (self.centre_distance_at(p) - self.half_diagonal_mm()).max(0.0)
+    }
+
+    /// Distance from `p` to the nearest bone voxel centre (mm), trilinear between voxel
+    /// centres, capped at [`BoneField::valid_up_to_mm`]; points off the crop get the cap.
+    #[must_use]
+    pub fn centre_distance_at(&self, p: &Point<Ct>) -> f64 {
         let c = self.crop_index(p);
         let cap = self.valid_up_to_mm;
         if (0..3).any(|a| c[a] < 0.0 || c[a] > (self.dims[a] - 1) as f64) {
@@ -282,7 +298,7 @@ impl BoneField {
         let mut best = (f64::INFINITY, 0.0);
         for s in 0..=n {
             let depth = len * s as f64 / n as f64;
-            let d = self.distance_at(&line.point_at(depth));
+            let d = self.centre_distance_at(&line.point_at(depth));
             if d < best.0 {
                 best = (d, depth);
             }
@@ -295,7 +311,7 @@ impl BoneField {
             )
             .map_or(0, |(l, _)| l);
         Clearance {
-            min_mm: best.0,
+            min_mm: (best.0 - self.half_diagonal_mm()).max(0.0),
             at_least: best.0 >= self.valid_up_to_mm,
             depth_mm: best.1,
             point: point.to_array(),

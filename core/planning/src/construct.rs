@@ -11,7 +11,8 @@
 //!    (the pedicles) and within 20 mm medially along `−l̂`. The target is the candidate at the
 //!    most medial lateral offset that has one, and there the one with the most room up to 4 mm
 //!    (ties broken by grid order): the foramen is the first free space lateral of the canal
-//!    between the pedicles, and the tip sits a few millimetres from the pedicle.
+//!    between the pedicles, and the tip sits a few millimetres from the pedicle. When no
+//!    trajectory (step 3) serves a candidate, the next is tried (at most 200).
 //! 3. **Trajectory**: the needle comes from posterior-lateral, `θ` from the sagittal plane
 //!    (`out = cos θ p̂ + sin θ l̂`), `θ` tried in 30°, 25°, 35°, 20°, 40°, 45°, 15°, 50° order and
 //!    tilted 0°, +10°, −10°, +20°, −20° about the normal of `l̂` and `p̂`; the first whose path
@@ -106,77 +107,78 @@ pub fn construct_target(
         .map(|(a, b, c)| pt(m + left * 40.0 * a + post * 40.0 * b + s * 30.0 * c))
         .collect();
     let field = BoneField::build(labels, &bone, None, &corners, 60.0);
-    let is_bone = |p: Vector3<f64>| field.distance_at(&pt(p)) < 0.6;
+    let is_bone = |p: Vector3<f64>| field.centre_distance_at(&pt(p)) < 0.6;
     let hits = |p: Vector3<f64>, d: Vector3<f64>, max: f64| {
         (1..=(max * 2.0) as usize).any(|k| is_bone(p + d * (k as f64 * 0.5)))
     };
-    // The most medial lateral offset with a qualifying candidate; there, the most room (up
-    // to 4 mm: a tip in the foramen sits a few millimetres from the pedicle).
-    let mut best: Option<(f64, Vector3<f64>)> = None;
+    // Candidates in order of preference: the most medial lateral offset first; there, the most
+    // room (up to 4 mm: a tip in the foramen sits a few millimetres from the pedicle).
+    let mut cands: Vec<(i32, f64, usize, f64, Vector3<f64>)> = Vec::new();
     for la in 12..=35 {
         for sup in -12..=12 {
             for po in -10..=25 {
                 let p = m + lat * f64::from(la) + post * f64::from(po) + s * f64::from(sup);
-                let room = field.distance_at(&pt(p));
-                if room < 2.5 || best.is_some_and(|(b, _)| room.min(4.0) <= b.min(4.0)) {
-                    continue;
-                }
-                if hits(p, s, 14.0) && hits(p, -s, 14.0) && hits(p, -lat, 20.0) {
-                    best = Some((room, p));
+                let room = field.centre_distance_at(&pt(p));
+                if room >= 2.5 && hits(p, s, 14.0) && hits(p, -s, 14.0) && hits(p, -lat, 20.0) {
+                    let n = cands.len();
+                    cands.push((la, -room.min(4.0), n, room, p));
                 }
             }
         }
-        if best.is_some() {
-            break;
-        }
     }
-    let (room, target) = best.ok_or(format!("{upper}/{lower} {}: no foramen candidate found", side.name()))?;
-    let normal = lat.cross(&post).normalize();
-    for theta in [30.0_f64, 25.0, 35.0, 20.0, 40.0, 45.0, 15.0, 50.0] {
-        for tilt in [0.0_f64, 10.0, -10.0, 20.0, -20.0] {
-            let (th, ti) = (theta.to_radians(), tilt.to_radians());
-            let out = (post * th.cos() + lat * th.sin()) * ti.cos() + normal * ti.sin();
-            let far = Line {
-                entry: pt(target + out * 200.0),
-                target: pt(target),
-            };
-            let Some(depth) = skin_depth(ct, &far, -400.0) else {
-                continue;
-            };
-            let line = Line {
-                entry: pt(target + out * depth),
-                target: pt(target),
-            };
-            let f = BoneField::build(labels, &bone, None, &[line.entry, line.target], 25.0);
-            let c = f.clearance(&line, 10.0, 0.25);
-            if c.min_mm >= 2.5 {
-                let r = (room - 0.5).clamp(1.5, 4.0);
-                // Equilateral triangle with inradius r: vertices at 2r from the centre; top edge
-                // (the pedicle side) horizontal, apex inferior.
-                let up = s;
-                let fwd = post;
-                let tri = [
-                    target + up * r + fwd * (r * 3f64.sqrt()),
-                    target + up * r - fwd * (r * 3f64.sqrt()),
-                    target - up * (2.0 * r),
-                ];
-                let mut pts = Vec::new();
-                for v in tri {
-                    for h in [-3.0, 3.0] {
-                        let q = v + lat * h;
-                        pts.push([q.x, q.y, q.z]);
+    cands.sort_by(|x, y| x.0.cmp(&y.0).then(x.1.total_cmp(&y.1)).then(x.2.cmp(&y.2)));
+    if cands.is_empty() {
+        return Err(format!("{upper}/{lower} {}: no foramen candidate found", side.name()));
+    }
+    // The first 200 candidates are tried in that order.
+    for &(_, _, _, room, target) in cands.iter().take(200) {
+        let normal = lat.cross(&post).normalize();
+        for theta in [30.0_f64, 25.0, 35.0, 20.0, 40.0, 45.0, 15.0, 50.0] {
+            for tilt in [0.0_f64, 10.0, -10.0, 20.0, -20.0] {
+                let (th, ti) = (theta.to_radians(), tilt.to_radians());
+                let out = (post * th.cos() + lat * th.sin()) * ti.cos() + normal * ti.sin();
+                let far = Line {
+                    entry: pt(target + out * 200.0),
+                    target: pt(target),
+                };
+                let Some(depth) = skin_depth(ct, &far, -400.0) else {
+                    continue;
+                };
+                let line = Line {
+                    entry: pt(target + out * depth),
+                    target: pt(target),
+                };
+                let f = BoneField::build(labels, &bone, None, &[line.entry, line.target], 25.0);
+                let c = f.clearance(&line, 10.0, 0.25);
+                if c.min_mm >= 2.5 {
+                    let r = (room - 0.5).clamp(1.5, 4.0);
+                    // Equilateral triangle with inradius r: vertices at 2r from the centre; top edge
+                    // (the pedicle side) horizontal, apex inferior.
+                    let up = s;
+                    let fwd = post;
+                    let tri = [
+                        target + up * r + fwd * (r * 3f64.sqrt()),
+                        target + up * r - fwd * (r * 3f64.sqrt()),
+                        target - up * (2.0 * r),
+                    ];
+                    let mut pts = Vec::new();
+                    for v in tri {
+                        for h in [-3.0, 3.0] {
+                            let q = v + lat * h;
+                            pts.push([q.x, q.y, q.z]);
+                        }
                     }
+                    let zone = Zone::from_points(&pts).map_err(|e| format!("{upper}/{lower}: zone: {e}"))?;
+                    let e = line.entry.to_array();
+                    return Ok(Constructed {
+                        entry: e,
+                        target: [target.x, target.y, target.z],
+                        zone,
+                        theta_deg: theta,
+                        tilt_deg: tilt,
+                        room_mm: room,
+                    });
                 }
-                let zone = Zone::from_points(&pts).map_err(|e| format!("{upper}/{lower}: zone: {e}"))?;
-                let e = line.entry.to_array();
-                return Ok(Constructed {
-                    entry: e,
-                    target: [target.x, target.y, target.z],
-                    zone,
-                    theta_deg: theta,
-                    tilt_deg: tilt,
-                    room_mm: room,
-                });
             }
         }
     }

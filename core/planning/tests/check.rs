@@ -91,9 +91,18 @@ fn clearance_of_a_line_past_a_ball_is_the_analytic_distance() {
         let field = BoneField::build(&labels, &ids, None, &[line.entry, line.target], 25.0);
         let c = field.clearance(&line, 0.0, 0.25);
         let truth = d - RADIUS;
+        eprintln!(
+            "d {d} mm: clearance {:.3} mm, analytic {truth:.3} mm, at {:.2} mm",
+            c.min_mm, c.depth_mm
+        );
         assert!(
             (c.min_mm - truth).abs() <= half_diag,
             "d {d}: clearance {} vs {truth} (±{half_diag})",
+            c.min_mm
+        );
+        assert!(
+            c.min_mm <= truth + 0.05,
+            "d {d}: {} above the analytic {truth}",
             c.min_mm
         );
         assert!((c.depth_mm - 50.0).abs() < 1.5, "tightest at {} mm", c.depth_mm);
@@ -104,7 +113,8 @@ fn clearance_of_a_line_past_a_ball_is_the_analytic_distance() {
     let line = passing_line(60.0);
     let field = BoneField::build(&labels, &ids, None, &[line.entry, line.target], 10.0);
     let c = field.clearance(&line, 0.0, 0.25);
-    assert!(c.at_least && (c.min_mm - 10.0).abs() < 1e-9, "{c:?}");
+    assert!(c.at_least && (c.min_mm - (10.0 - half_diag)).abs() < 1e-9, "{c:?}");
+    // Conservative: never above the analytic clearance by more than interpolation noise.
 }
 
 #[test]
