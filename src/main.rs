@@ -6,6 +6,7 @@
 
 mod drr_cmd;
 mod peak_memory;
+mod plan_cmd;
 mod register_cmd;
 mod study_cmd;
 
@@ -65,6 +66,11 @@ enum Cmd {
     /// (intrinsics and pose, or source and detector corners) to `.npy`, PNG or DICOM
     /// (docs/drr.md).
     Drr(drr_cmd::DrrArgs),
+    /// Check an injection plan against its CT, or exchange it with 3D Slicer.
+    Plan {
+        #[command(subcommand)]
+        command: plan_cmd::PlanCmd,
+    },
 }
 
 #[derive(Subcommand, Debug)]
@@ -159,6 +165,7 @@ fn main() -> ExitCode {
         Cmd::Study(args) => study_cmd::study_cmd(&args),
         Cmd::Register(args) => register_cmd::register_cmd(&args),
         Cmd::Drr(args) => drr_cmd::drr_cmd(&args),
+        Cmd::Plan { command } => plan_cmd::plan_cmd(&command),
         Cmd::Log {
             command: LogCmd::Inspect { log },
         } => inspect_cmd(&log),
