@@ -5,6 +5,9 @@
 //!
 //! * [`bb`]: the device pose from BB observations (the hook for a BB detector), by the
 //!   existing PnP;
+//! * [`detect`]: automatic BB detection in X-ray images (LoG blobs, a sub-pixel sphere fit,
+//!   matching to the model by RANSAC over correspondences and PnP);
+//! * [`synthetic`]: simulated calibration images (device DRR, background, Poisson noise);
 //! * [`handeye`]: `AX = XB` / `AX = YB` — Park–Martin, Daniilidis' dual quaternions and a
 //!   joint Levenberg–Marquardt refinement, with degenerate input rejected;
 //! * [`needle`]: the needle tip and base in `D` from K ≥ 6 images (ray triangulation, then
@@ -22,13 +25,16 @@
 
 pub mod bb;
 pub mod chain;
+pub mod detect;
 pub mod file;
 pub mod handeye;
 mod linalg;
 pub mod needle;
 pub mod simulate;
+pub mod synthetic;
 
 pub use bb::{BbObservation, BbPnpSettings};
+pub use detect::{DetectError, DetectSettings, Detection, detect_bbs};
 pub use file::{Calibration, CalibrationBounds, CalibrationFileError};
 pub use handeye::{HandEyeCalibration, HandEyeError, HandEyeSettings, MotionPairs, RefineMode};
 pub use needle::{NeedleCalibration, NeedleError, NeedleObservation, NeedleSettings};
