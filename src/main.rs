@@ -4,6 +4,7 @@
 //! report. Later subcommands (replay, registration, calibration, planning) join it here.
 #![forbid(unsafe_code)]
 
+mod calibrate_cmd;
 mod register_cmd;
 mod study_cmd;
 
@@ -59,6 +60,9 @@ enum Cmd {
     /// Register C-arm images to the CT and the device model (a documented JSON problem →
     /// JSON result with poses, quality metrics and timings; `--overlay` draws the outlines).
     Register(register_cmd::RegisterArgs),
+    /// System calibration: `needle FILE`, `hand-eye FILE [--needle N]` from files, or
+    /// `--simulate` (the simulated operating room, the paper's figures beside ours).
+    Calibrate(calibrate_cmd::CalibrateArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -152,6 +156,7 @@ fn main() -> ExitCode {
         Cmd::Replay { log } => replay_cmd(&log),
         Cmd::Study(args) => study_cmd::study_cmd(&args),
         Cmd::Register(args) => register_cmd::register_cmd(&args),
+        Cmd::Calibrate(args) => calibrate_cmd::calibrate_cmd(&args),
         Cmd::Log {
             command: LogCmd::Inspect { log },
         } => inspect_cmd(&log),

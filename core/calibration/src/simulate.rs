@@ -19,8 +19,13 @@
 //!    RMS [`SimulationSettings::tracker_translation_rms_mm`] /
 //!    [`SimulationSettings::tracker_rotation_rms_deg`] (isotropic Gaussians, σ = RMS/√3 per
 //!    axis), the flange pose likewise with the robot's repeatability, and the device pose by
-//!    [`device_pose_from_bbs`] (the existing PnP) on the BB centres projected with the [`CarmGeometry`] plus Gaussian pixel
-//!    noise of σ = [`SimulationSettings::bb_noise_px`] per axis.
+//!    [`device_pose_from_bbs`] (the existing PnP) on the BB centres: with
+//!    [`BbSource::Gaussian`] (the default) projected with the [`CarmGeometry`] plus Gaussian
+//!    pixel noise of σ = [`SimulationSettings::bb_noise_px`] per axis; with
+//!    [`BbSource::Images`] detected ([`detect_bbs`], no rough pose) in an image rendered at
+//!    the true pose ([`ImageSimulator`]: device DRR, background, Poisson noise, photon seed
+//!    drawn from the run's `StdRng`), the detector's errors against the true projections
+//!    tallied in [`SimulationReport::detector`].
 //! 3. **Needle images** ([`SimulationSettings::needle_images`]): new device poses drawn the same
 //!    way, PnP as above, and the true tip and base projected with σ =
 //!    [`SimulationSettings::needle_point_noise_px`]; then [`calibrate_needle`].
@@ -50,10 +55,13 @@ use serde::{Deserialize, Serialize};
 
 use crate::bb::{BbError, BbObservation, BbPnpSettings, device_pose_from_bbs};
 use crate::chain;
+use crate::detect::{DetectError, DetectSettings, detect_bbs};
 use crate::file::{Calibration, Provenance};
 use crate::handeye::{self, HandEyeError, HandEyeEstimate, HandEyeSettings};
 use crate::linalg::{quaternion_from_rotation_vector, stats};
 use crate::needle::{NeedleError, NeedleObservation, NeedleSettings, calibrate_needle};
+use crate::synthetic::{Background, ImageSimulator};
+use foramen_imaging::xray::XrayError;
 
 /// How many times a device pose is redrawn before the simulation gives up on visibility.
 const MAX_POSE_DRAWS: usize = 1000;
@@ -76,8 +84,10 @@ pub struct SimulationSettings {
     pub robot_translation_rms_mm: f64,
     /// Robot flange-pose rotation error, RMS angle.
     pub robot_rotation_rms_deg: f64,
-    /// BB centre detection noise, σ per image axis (pixels).
+    /// BB centre detection noise, σ per image axis (pixels), with [`BbSource::Gaussian`].
     pub bb_noise_px: f64,
+    /// Where the BB centres come from.
+    pub bb_source: BbSource,
     /// Needle tip/base marking noise, σ per image axis (pixels).
     pub needle_point_noise_px: f64,
     /// Needle tip distance beyond the guide tube's end.
@@ -112,6 +122,7 @@ impl Default for SimulationSettings {
             robot_translation_rms_mm: 0.05,
             robot_rotation_rms_deg: 0.01,
             bb_noise_px: 0.5,
+            bb_source: BbSource::Gaussian,
             needle_point_noise_px: 0.5,
             needle_protrusion_mm: 50.0,
             source_to_device_mm: 700.0,
@@ -123,6 +134,37 @@ impl Default for SimulationSettings {
             date: "simulation".to_string(),
         }
     }
+}
+
+/// Where the simulated BB centres come from.
+#[derive(Copy, Clone, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum BbSource {
+    /// The true projections plus Gaussian noise of [`SimulationSettings::bb_noise_px`].
+    #[default]
+    Gaussian,
+    /// Each image rendered ([`ImageSimulator`]: the device DRR over the background, Poisson
+    /// noise at N0 = 2000) and its BBs detected ([`detect_bbs`], no rough pose, seeded by
+    /// the station), so the PnP sees the detector's real error.
+    Images {
+        /// What lies behind the device.
+        background: Background,
+    },
+}
+
+/// The detector's accuracy in a [`BbSource::Images`] simulation (against the true projected
+/// centres).
+#[derive(Copy, Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DetectorReport {
+    /// BBs inside the image and not merged with another BB (under the true pose).
+    pub visible: usize,
+    /// Of those, observed (matched within 3 px of the truth).
+    pub found: usize,
+    /// Observations more than 3 px from their BB's true projection (mislabels).
+    pub wrong: usize,
+    /// Centre error of the observed BBs (pixels).
+    pub centre_error_px: MeanStd,
+    /// RMS of the centre errors (pixels).
+    pub centre_error_rms_px: f64,
 }
 
 /// Why a simulated calibration failed.
@@ -160,6 +202,30 @@ pub enum SimulationError {
     /// The needle calibration failed.
     #[error("needle calibration: {0}")]
     Needle(#[from] NeedleError),
+    /// The device model for the images could not be built.
+    #[error("device model: {0}")]
+    Device(String),
+    /// An image could not be simulated.
+    #[error("simulating {what} {index}'s image: {reason}")]
+    Xray {
+        /// `"station"` or `"needle image"`.
+        what: &'static str,
+        /// Its index.
+        index: usize,
+        /// The simulator's error.
+        reason: String,
+    },
+    /// BB detection failed on an image.
+    #[error("BB detection ({what} {index}): {source}")]
+    Detect {
+        /// `"station"` or `"needle image"`.
+        what: &'static str,
+        /// Its index.
+        index: usize,
+        /// The detector's error.
+        #[source]
+        source: DetectError,
+    },
 }
 
 /// Mean ± std and maximum of a list (mm or deg).
@@ -222,6 +288,8 @@ pub struct SimulationReport {
     pub needle_base_error_mm: f64,
     /// RMS BB reprojection error of the hand-eye stations' PnP (pixels), mean over stations.
     pub pnp_rms_px: f64,
+    /// The detector's accuracy over all images ([`BbSource::Images`] only).
+    pub detector: Option<DetectorReport>,
     /// Park–Martin.
     pub park_martin: SolverReport,
     /// Daniilidis.
@@ -243,9 +311,22 @@ const PAPER_NEEDLE_BASE: &str = "0.6 ± 0.4 mm";
 impl fmt::Display for SimulationReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         let s = &self.settings;
+        let bbs = match (&s.bb_source, &self.detector) {
+            (BbSource::Images { background }, Some(d)) => format!(
+                "BBs detected in simulated images ({background:?} background, N0 2000): {}/{} visible found, {} mislabelled, centre error {:.3} ± {:.3} px (RMS {:.3}, max {:.3})",
+                d.found,
+                d.visible,
+                d.wrong,
+                d.centre_error_px.mean,
+                d.centre_error_px.std,
+                d.centre_error_rms_px,
+                d.centre_error_px.max
+            ),
+            _ => format!("BBs: true projections + Gaussian σ {} px per axis", s.bb_noise_px),
+        };
         writeln!(
             f,
-            "Simulated calibration (seed {}, {} stations, {} needle images; tracker {} mm / {}°, robot {} mm / {}°, BBs {} px, needle marks {} px)",
+            "Simulated calibration (seed {}, {} stations, {} needle images; tracker {} mm / {}°, robot {} mm / {}°, needle marks {} px)",
             s.seed,
             s.configurations,
             s.needle_images,
@@ -253,9 +334,9 @@ impl fmt::Display for SimulationReport {
             s.tracker_rotation_rms_deg,
             s.robot_translation_rms_mm,
             s.robot_rotation_rms_deg,
-            s.bb_noise_px,
             s.needle_point_noise_px
         )?;
+        writeln!(f, "{bbs}")?;
         writeln!(f, "{:<44} {:>22} {:>16}", "quantity", "ours", "paper")?;
         let ms = |m: &MeanStd| format!("{:.3} ± {:.3} mm", m.mean, m.std);
         writeln!(
@@ -459,14 +540,89 @@ fn project_noisy(camera: &CarmGeometry, p: &Point<Carm>, sigma: f64, rng: &mut S
     [q[0] + gauss(rng) * sigma, q[1] + gauss(rng) * sigma]
 }
 
+/// Detector statistics accumulated over the images.
+#[derive(Default)]
+struct DetectorTally {
+    visible: usize,
+    found: usize,
+    wrong: usize,
+    errors: Vec<f64>,
+}
+
+fn detected_observations(
+    s: &SimulationSettings,
+    scene: &Scene,
+    truth: &Pose<Carm, Device>,
+    imager: &ImageSimulator,
+    photon_seed: u64,
+    (what, index): (&'static str, usize),
+    tally: &mut DetectorTally,
+) -> Result<Vec<BbObservation>, SimulationError> {
+    let cam = &s.camera;
+    let image = imager
+        .image(cam, truth, photon_seed)
+        .map_err(|e: XrayError| SimulationError::Xray {
+            what,
+            index,
+            reason: e.to_string(),
+        })?;
+    let settings = DetectSettings {
+        seed: photon_seed,
+        ..DetectSettings::default()
+    };
+    let det = detect_bbs(&image, cam, &scene.bbs, imager.model.bb_radius_mm, None, &settings)
+        .map_err(|source| SimulationError::Detect { what, index, source })?;
+    let proj: Vec<[f64; 2]> = scene
+        .bbs
+        .iter()
+        .map(|b| cam.project(&truth.transform_point(b)).unwrap_or([f64::NAN, f64::NAN]))
+        .collect();
+    let r_px = det.expected_radius_px;
+    for (k, p) in proj.iter().enumerate() {
+        let apart = proj
+            .iter()
+            .enumerate()
+            .all(|(j, q)| j == k || (q[0] - p[0]).hypot(q[1] - p[1]) >= 2.2 * r_px);
+        let inside =
+            p[0] > r_px && p[1] > r_px && p[0] < cam.width as f64 - 1.0 - r_px && p[1] < cam.height as f64 - 1.0 - r_px;
+        if apart && inside {
+            tally.visible += 1;
+        }
+    }
+    for o in &det.observations {
+        let Some(k) = o.bb_index else { continue };
+        let e = (o.centre_px[0] - proj[k][0]).hypot(o.centre_px[1] - proj[k][1]);
+        if e > 3.0 {
+            tally.wrong += 1;
+        } else {
+            tally.found += 1;
+            tally.errors.push(e);
+        }
+    }
+    Ok(det.observations)
+}
+
+struct PnpContext<'a> {
+    imager: Option<&'a ImageSimulator>,
+    tally: DetectorTally,
+}
+
 fn pnp_pose(
     s: &SimulationSettings,
     scene: &Scene,
     truth: &Pose<Carm, Device>,
     rng: &mut StdRng,
+    ctx: &mut PnpContext<'_>,
     what: &'static str,
     index: usize,
 ) -> Result<(Pose<Carm, Device>, f64), SimulationError> {
+    if let Some(imager) = ctx.imager {
+        let photon_seed: u64 = rng.random();
+        let observations = detected_observations(s, scene, truth, imager, photon_seed, (what, index), &mut ctx.tally)?;
+        let r = device_pose_from_bbs(&s.camera, &scene.bbs, &observations, &BbPnpSettings::default())
+            .map_err(|source| SimulationError::Pnp { what, index, source })?;
+        return Ok((r.pose, r.rms_px));
+    }
     let observations: Vec<BbObservation> = scene
         .bbs
         .iter()
@@ -496,7 +652,30 @@ fn pose_error<A: foramen_geometry::Frame, B: foramen_geometry::Frame>(
 ///
 /// [`SimulationError`]: invalid settings, or a PnP, hand-eye or needle failure.
 pub fn run(settings: &SimulationSettings) -> Result<SimulationReport, SimulationError> {
+    run_with_progress(settings, &mut |_, _| {})
+}
+
+/// [`run`], calling `progress(done, total)` after each image (stations, then needle images).
+///
+/// # Errors
+///
+/// As [`run`].
+pub fn run_with_progress(
+    settings: &SimulationSettings,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<SimulationReport, SimulationError> {
     check(settings)?;
+    let imager = match settings.bb_source {
+        BbSource::Gaussian => None,
+        BbSource::Images { background } => {
+            Some(ImageSimulator::new(background).map_err(|e| SimulationError::Device(e.to_string()))?)
+        }
+    };
+    let mut ctx = PnpContext {
+        imager: imager.as_ref(),
+        tally: DetectorTally::default(),
+    };
+    let total_images = settings.configurations + settings.needle_images;
     let s = settings;
     let mut rng = StdRng::seed_from_u64(s.seed);
     let design = DeviceDesign::default();
@@ -538,7 +717,8 @@ pub fn run(settings: &SimulationSettings) -> Result<SimulationReport, Simulation
             s.robot_translation_rms_mm,
             s.robot_rotation_rms_deg,
         ));
-        let (pose, rms) = pnp_pose(s, &scene, &carm_dev, &mut rng, "station", i)?;
+        let (pose, rms) = pnp_pose(s, &scene, &carm_dev, &mut rng, &mut ctx, "station", i)?;
+        progress(i + 1, total_images);
         pnp_poses.push(pose);
         pnp_rms += rms / n as f64;
         truth_carm.push(carm_dev);
@@ -548,7 +728,8 @@ pub fn run(settings: &SimulationSettings) -> Result<SimulationReport, Simulation
     let mut observations = Vec::with_capacity(s.needle_images);
     for k in 0..s.needle_images {
         let carm_dev = draw_device_pose(&mut rng, s, &scene)?;
-        let (pose, _) = pnp_pose(s, &scene, &carm_dev, &mut rng, "needle image", k)?;
+        let (pose, _) = pnp_pose(s, &scene, &carm_dev, &mut rng, &mut ctx, "needle image", k)?;
+        progress(n + k + 1, total_images);
         let tip_px = project_noisy(
             &s.camera,
             &carm_dev.transform_point(&scene.tip),
@@ -657,6 +838,17 @@ pub fn run(settings: &SimulationSettings) -> Result<SimulationReport, Simulation
         needle_tip_error_mm: needle.tip.position.distance(&scene.tip),
         needle_base_error_mm: needle.base.position.distance(&scene.base),
         pnp_rms_px: pnp_rms,
+        detector: ctx.imager.map(|_| {
+            let t = &ctx.tally;
+            let rms = libm::sqrt(t.errors.iter().map(|e| e * e).sum::<f64>() / t.errors.len().max(1) as f64);
+            DetectorReport {
+                visible: t.visible,
+                found: t.found,
+                wrong: t.wrong,
+                centre_error_px: MeanStd::of(&t.errors),
+                centre_error_rms_px: rms,
+            }
+        }),
         park_martin,
         daniilidis,
         refined,
