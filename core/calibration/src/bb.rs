@@ -1,5 +1,5 @@
-//! The device pose from BB observations: the step between a BB detector (not part of this
-//! crate) and the hand-eye and needle calibrations.
+//! The device pose from BB observations: the step between a BB detector
+//! ([`crate::detect`], or manual annotation) and the hand-eye and needle calibrations.
 //!
 //! A detector reports [`BbObservation`]s: a centre in pixels, which model BB it is (when it
 //! knows), and a confidence. [`device_pose_from_bbs`] keeps the labelled observations at or
