@@ -4,6 +4,7 @@
 //! report. Later subcommands (replay, registration, calibration, planning) join it here.
 #![forbid(unsafe_code)]
 
+mod calibrate_cmd;
 mod drr_cmd;
 mod peak_memory;
 mod plan_cmd;
@@ -71,6 +72,9 @@ enum Cmd {
         #[command(subcommand)]
         command: plan_cmd::PlanCmd,
     },
+    /// System calibration: `needle FILE`, `hand-eye FILE [--needle N]` from files, or
+    /// `--simulate` (the simulated operating room, the paper's figures beside ours).
+    Calibrate(calibrate_cmd::CalibrateArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -166,6 +170,7 @@ fn main() -> ExitCode {
         Cmd::Register(args) => register_cmd::register_cmd(&args),
         Cmd::Drr(args) => drr_cmd::drr_cmd(&args),
         Cmd::Plan { command } => plan_cmd::plan_cmd(&command),
+        Cmd::Calibrate(args) => calibrate_cmd::calibrate_cmd(&args),
         Cmd::Log {
             command: LogCmd::Inspect { log },
         } => inspect_cmd(&log),
