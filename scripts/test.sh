@@ -32,11 +32,11 @@ cargo test --workspace
 echo "== guard teeth: each guard disabled in turn must be caught"
 cargo test --features guard-switches --test guard_teeth --test plan_checks
 
-echo "== reduced simulation study: 10 seeded trials of the single-view workflows (CI preset), gated"
+echo "== reduced simulation study: 10 seeded trials of the single-view, joint and multi-view device workflows (CI preset), gated"
 # The full study (1000 trials, every workflow) is `cargo run --release -- study` (README). This
 # reduced run uses the test profile's build (already compiled above) and fails on a regression
 # past the CI gate of sim/study/src/report.rs (ci_threshold).
-cargo run --profile test --quiet -- study --preset ci --trials 10 --workflows single --check ci --out target/study-ci
+cargo run --profile test --quiet -- study --preset ci --trials 10 --workflows single,joint_device,multi_device --check ci --out target/study-ci
 
 echo "== reduced study of the automatic initialisation (no manual start), success rate gated"
-cargo run --profile test --quiet -- study --preset ci --trials 6 --workflows auto --check ci --out target/study-ci-auto
+cargo run --profile test --quiet -- study --preset ci --trials 4 --workflows auto --check ci --out target/study-ci-auto

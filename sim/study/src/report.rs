@@ -320,18 +320,20 @@ pub fn failures(summaries: &[Summary], slack: f64) -> Vec<String> {
     out
 }
 
-/// CI's regression gate for the reduced study (`--preset ci --workflows single`): per workflow
-/// `(max mean mm, max mean deg)`. These are *not* the targets: they sit above what the
-/// CI preset measured (README) so that a regression fails CI while the full-size study is what
-/// is compared with the paper.
+/// CI's regression gate for the reduced study (`--preset ci --workflows
+/// single,joint_device,multi_device`): per workflow `(max mean mm, max mean deg)`. Mostly *not*
+/// the targets: they sit above what the CI preset measured (README) so that a regression
+/// fails CI while the full-size study is what is compared with the paper. The multi-view device
+/// meets its target at the reduced size, so its gate is the target.
 #[must_use]
 pub fn ci_threshold(workflow: &str) -> Option<(f64, f64)> {
     Some(match workflow {
         "single_view_rigid_spine" => (4.5, 7.0),
         "single_view_vertebra" => (3.5, 1.0),
         "single_view_device" => (8.0, 12.0),
-        "single_view_joint_device" => (10.0, 3.0),
-        "multi_view_device" => (1.0, 1.0),
+        "single_view_joint_device" => (6.0, 1.5),
+        // The issue's own target: the reduced preset meets it.
+        "multi_view_device" => (0.2, 0.5),
         _ => return None,
     })
 }
