@@ -581,19 +581,9 @@ fn read_slice(path: &Path, obj: &DefaultDicomObject) -> Result<Slice, DicomCtErr
             ),
         ));
     }
-    let mask: u32 = (1u32 << stored) - 1;
     let mut hu = Vec::with_capacity(n);
     for i in 0..n {
-        let raw = if bpp == 2 {
-            u32::from(u16::from_le_bytes([bytes[2 * i], bytes[2 * i + 1]]))
-        } else {
-            u32::from(bytes[i])
-        } & mask;
-        let v = if signed && raw & (1 << (stored - 1)) != 0 {
-            f64::from(raw) - f64::from(1u32 << stored)
-        } else {
-            f64::from(raw)
-        };
+        let v = crate::xray_dicom::stored_pixel(&bytes, i, bpp, stored, signed);
         let value = slope * v + intercept;
         let f = value as f32;
         if !f.is_finite() {

@@ -241,19 +241,9 @@ pub fn read_dicom(path: &Path) -> Result<XrayImage, XrayIoError> {
             bytes.len()
         )));
     }
-    let mask: u32 = if stored == 32 { u32::MAX } else { (1u32 << stored) - 1 };
     let mut pixels = Vec::with_capacity(n);
     for i in 0..n {
-        let raw = if bpp == 2 {
-            u32::from(u16::from_le_bytes([bytes[2 * i], bytes[2 * i + 1]]))
-        } else {
-            u32::from(bytes[i])
-        } & mask;
-        let v = if signed && raw & (1 << (stored - 1)) != 0 {
-            f64::from(raw) - f64::from(1u32 << stored)
-        } else {
-            f64::from(raw)
-        };
+        let v = stored_pixel(&bytes, i, bpp, stored, signed);
         pixels.push((slope * v + intercept) as f32);
     }
     let image = Image {
@@ -453,4 +443,21 @@ fn uid_for(x: &XrayImage) -> String {
     }
     // Keep the first digit after "2.25." non-zero and the number at most 39 digits.
     format!("2.25.{}", (h >> 1) | (1u128 << 126))
+}
+
+/// The stored value of pixel `i` of little-endian pixel data with `bpp` (1 or 2) bytes per
+/// pixel: masked to its `stored` bits (1..=16) and, when `signed`, sign-extended. Shared by the
+/// X-ray and CT readers.
+pub(crate) fn stored_pixel(bytes: &[u8], i: usize, bpp: usize, stored: u32, signed: bool) -> f64 {
+    let mask: u32 = if stored >= 32 { u32::MAX } else { (1u32 << stored) - 1 };
+    let raw = if bpp == 2 {
+        u32::from(u16::from_le_bytes([bytes[2 * i], bytes[2 * i + 1]]))
+    } else {
+        u32::from(bytes[i])
+    } & mask;
+    if signed && (1..32).contains(&stored) && raw & (1 << (stored - 1)) != 0 {
+        f64::from(raw) - f64::from(1u32 << stored)
+    } else {
+        f64::from(raw)
+    }
 }
