@@ -59,13 +59,10 @@ use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 
 use crate::nifti::{NiftiError, read_nifti};
 use crate::volume::Volume;
-use crate::xray_dicom::ds;
+use crate::xray_dicom::{EXPLICIT_VR_BIG_ENDIAN, ds};
 
-const IMPLICIT_VR_LE: &str = "1.2.840.10008.1.2";
-const EXPLICIT_VR_LE: &str = "1.2.840.10008.1.2.1";
-const EXPLICIT_VR_BE: &str = "1.2.840.10008.1.2.2";
 /// CT Image Storage.
-pub const CT_IMAGE_STORAGE: &str = "1.2.840.10008.5.1.4.1.1.2";
+pub const CT_IMAGE_STORAGE: &str = uids::CT_IMAGE_STORAGE;
 
 /// Largest deviation of a direction cosine from the first slice's, and of `r`, `c` from unit
 /// and orthogonal.
@@ -77,44 +74,9 @@ const GAP_ABS_TOLERANCE: f64 = 1e-3;
 /// Slice gap and stacking tolerance: part relative to the median gap.
 const GAP_REL_TOLERANCE: f64 = 1e-2;
 
-/// The tags used here (group, element).
-mod tag {
-    use dicom_core::Tag;
-    pub const SOP_CLASS_UID: Tag = Tag(0x0008, 0x0016);
-    pub const SOP_INSTANCE_UID: Tag = Tag(0x0008, 0x0018);
-    pub const STUDY_DATE: Tag = Tag(0x0008, 0x0020);
-    pub const STUDY_TIME: Tag = Tag(0x0008, 0x0030);
-    pub const ACCESSION_NUMBER: Tag = Tag(0x0008, 0x0050);
-    pub const MODALITY: Tag = Tag(0x0008, 0x0060);
-    pub const REFERRING_PHYSICIAN: Tag = Tag(0x0008, 0x0090);
-    pub const PATIENT_NAME: Tag = Tag(0x0010, 0x0010);
-    pub const PATIENT_ID: Tag = Tag(0x0010, 0x0020);
-    pub const PATIENT_BIRTH_DATE: Tag = Tag(0x0010, 0x0030);
-    pub const PATIENT_SEX: Tag = Tag(0x0010, 0x0040);
-    pub const SLICE_THICKNESS: Tag = Tag(0x0018, 0x0050);
-    pub const STUDY_INSTANCE_UID: Tag = Tag(0x0020, 0x000D);
-    pub const SERIES_INSTANCE_UID: Tag = Tag(0x0020, 0x000E);
-    pub const STUDY_ID: Tag = Tag(0x0020, 0x0010);
-    pub const SERIES_NUMBER: Tag = Tag(0x0020, 0x0011);
-    pub const INSTANCE_NUMBER: Tag = Tag(0x0020, 0x0013);
-    pub const IMAGE_POSITION: Tag = Tag(0x0020, 0x0032);
-    pub const IMAGE_ORIENTATION: Tag = Tag(0x0020, 0x0037);
-    pub const FRAME_OF_REFERENCE_UID: Tag = Tag(0x0020, 0x0052);
-    pub const SAMPLES_PER_PIXEL: Tag = Tag(0x0028, 0x0002);
-    pub const PHOTOMETRIC: Tag = Tag(0x0028, 0x0004);
-    pub const NUMBER_OF_FRAMES: Tag = Tag(0x0028, 0x0008);
-    pub const ROWS: Tag = Tag(0x0028, 0x0010);
-    pub const COLUMNS: Tag = Tag(0x0028, 0x0011);
-    pub const PIXEL_SPACING: Tag = Tag(0x0028, 0x0030);
-    pub const BITS_ALLOCATED: Tag = Tag(0x0028, 0x0100);
-    pub const BITS_STORED: Tag = Tag(0x0028, 0x0101);
-    pub const HIGH_BIT: Tag = Tag(0x0028, 0x0102);
-    pub const PIXEL_REPRESENTATION: Tag = Tag(0x0028, 0x0103);
-    pub const RESCALE_INTERCEPT: Tag = Tag(0x0028, 0x1052);
-    pub const RESCALE_SLOPE: Tag = Tag(0x0028, 0x1053);
-    pub const RESCALE_TYPE: Tag = Tag(0x0028, 0x1054);
-    pub const PIXEL_DATA: Tag = Tag(0x7FE0, 0x0010);
-}
+use dicom_dictionary_std::tags as tag;
+/// The tags and UIDs used here, from the standard dictionary.
+use dicom_dictionary_std::uids;
 
 /// Why a DICOM CT series could not be read or written. Every variant names the file or folder.
 #[derive(Debug, thiserror::Error)]
@@ -424,7 +386,13 @@ fn open(path: &Path) -> Result<(DefaultDicomObject, String), DicomCtError> {
 /// Decodes one slice of the chosen series.
 fn read_slice(path: &Path, obj: &DefaultDicomObject) -> Result<Slice, DicomCtError> {
     let ts = obj.meta().transfer_syntax().trim_end_matches('\0').trim().to_owned();
-    if ![IMPLICIT_VR_LE, EXPLICIT_VR_LE, EXPLICIT_VR_BE].contains(&ts.as_str()) {
+    if ![
+        uids::IMPLICIT_VR_LITTLE_ENDIAN,
+        uids::EXPLICIT_VR_LITTLE_ENDIAN,
+        EXPLICIT_VR_BIG_ENDIAN,
+    ]
+    .contains(&ts.as_str())
+    {
         return Err(DicomCtError::CompressedSyntax {
             path: path.to_path_buf(),
             syntax: ts,
@@ -532,8 +500,8 @@ fn read_slice(path: &Path, obj: &DefaultDicomObject) -> Result<Slice, DicomCtErr
             format!("{ps:?} must be positive"),
         ));
     }
-    let iop = floats(tag::IMAGE_ORIENTATION, "ImageOrientationPatient", 6)?;
-    let ipp = floats(tag::IMAGE_POSITION, "ImagePositionPatient", 3)?;
+    let iop = floats(tag::IMAGE_ORIENTATION_PATIENT, "ImageOrientationPatient", 6)?;
+    let ipp = floats(tag::IMAGE_POSITION_PATIENT, "ImagePositionPatient", 3)?;
     let slope = opt_float(tag::RESCALE_SLOPE, "RescaleSlope")?.unwrap_or(1.0);
     let intercept = opt_float(tag::RESCALE_INTERCEPT, "RescaleIntercept")?.unwrap_or(0.0);
     if slope == 0.0 {
@@ -781,7 +749,7 @@ pub fn write_dicom_series(dir: impl AsRef<Path>, volume: &Volume) -> Result<(), 
             empty(tag::STUDY_TIME, VR::TM),
             empty(tag::ACCESSION_NUMBER, VR::SH),
             s(tag::MODALITY, VR::CS, "CT"),
-            empty(tag::REFERRING_PHYSICIAN, VR::PN),
+            empty(tag::REFERRING_PHYSICIAN_NAME, VR::PN),
             empty(tag::PATIENT_NAME, VR::PN),
             empty(tag::PATIENT_ID, VR::LO),
             empty(tag::PATIENT_BIRTH_DATE, VR::DA),
@@ -792,11 +760,11 @@ pub fn write_dicom_series(dir: impl AsRef<Path>, volume: &Volume) -> Result<(), 
             empty(tag::STUDY_ID, VR::SH),
             s(tag::SERIES_NUMBER, VR::IS, "1"),
             s(tag::INSTANCE_NUMBER, VR::IS, &(k + 1).to_string()),
-            strs(tag::IMAGE_POSITION, vec![ds(p.x), ds(p.y), ds(p.z)]),
-            strs(tag::IMAGE_ORIENTATION, iop.clone()),
+            strs(tag::IMAGE_POSITION_PATIENT, vec![ds(p.x), ds(p.y), ds(p.z)]),
+            strs(tag::IMAGE_ORIENTATION_PATIENT, iop.clone()),
             s(tag::FRAME_OF_REFERENCE_UID, VR::UI, &format!("{uid}.4")),
             u16v(tag::SAMPLES_PER_PIXEL, 1),
-            s(tag::PHOTOMETRIC, VR::CS, "MONOCHROME2"),
+            s(tag::PHOTOMETRIC_INTERPRETATION, VR::CS, "MONOCHROME2"),
             u16v(tag::ROWS, rows),
             u16v(tag::COLUMNS, cols),
             strs(tag::PIXEL_SPACING, vec![ds(dy), ds(dx)]),
@@ -815,7 +783,7 @@ pub fn write_dicom_series(dir: impl AsRef<Path>, volume: &Volume) -> Result<(), 
         ];
         let path = dir.join(format!("slice_{k:04}.dcm"));
         let file = InMemDicomObject::from_element_iter(elements)
-            .with_meta(FileMetaTableBuilder::new().transfer_syntax(EXPLICIT_VR_LE))
+            .with_meta(FileMetaTableBuilder::new().transfer_syntax(uids::EXPLICIT_VR_LITTLE_ENDIAN))
             .map_err(|e| unwritable(format!("cannot build the file meta group: {e}")))?;
         file.write_to_file(&path).map_err(|e| DicomCtError::Unwritable {
             path: path.clone(),

@@ -46,51 +46,13 @@ use crate::camera::CarmGeometry;
 use crate::image::Image;
 use crate::xray_io::{PixelMeaning, PositionerAngles, XrayImage, XrayIoError, XrayMetadata, png_scale_for};
 
-const IMPLICIT_VR_LE: &str = "1.2.840.10008.1.2";
-const EXPLICIT_VR_LE: &str = "1.2.840.10008.1.2.1";
-const EXPLICIT_VR_BE: &str = "1.2.840.10008.1.2.2";
-const SECONDARY_CAPTURE: &str = "1.2.840.10008.5.1.4.1.1.7";
+use dicom_dictionary_std::tags as tag;
+/// The tags and UIDs used here, from the standard dictionary.
+use dicom_dictionary_std::uids;
 
-/// The tags used here (group, element).
-mod tag {
-    use dicom_core::Tag;
-    pub const SOP_CLASS_UID: Tag = Tag(0x0008, 0x0016);
-    pub const SOP_INSTANCE_UID: Tag = Tag(0x0008, 0x0018);
-    pub const STUDY_DATE: Tag = Tag(0x0008, 0x0020);
-    pub const STUDY_TIME: Tag = Tag(0x0008, 0x0030);
-    pub const ACCESSION_NUMBER: Tag = Tag(0x0008, 0x0050);
-    pub const MODALITY: Tag = Tag(0x0008, 0x0060);
-    pub const CONVERSION_TYPE: Tag = Tag(0x0008, 0x0064);
-    pub const REFERRING_PHYSICIAN: Tag = Tag(0x0008, 0x0090);
-    pub const PATIENT_NAME: Tag = Tag(0x0010, 0x0010);
-    pub const PATIENT_ID: Tag = Tag(0x0010, 0x0020);
-    pub const PATIENT_BIRTH_DATE: Tag = Tag(0x0010, 0x0030);
-    pub const PATIENT_SEX: Tag = Tag(0x0010, 0x0040);
-    pub const SDD: Tag = Tag(0x0018, 0x1110);
-    pub const IMAGER_PIXEL_SPACING: Tag = Tag(0x0018, 0x1164);
-    pub const PRIMARY_ANGLE: Tag = Tag(0x0018, 0x1510);
-    pub const SECONDARY_ANGLE: Tag = Tag(0x0018, 0x1511);
-    pub const STUDY_INSTANCE_UID: Tag = Tag(0x0020, 0x000D);
-    pub const SERIES_INSTANCE_UID: Tag = Tag(0x0020, 0x000E);
-    pub const STUDY_ID: Tag = Tag(0x0020, 0x0010);
-    pub const SERIES_NUMBER: Tag = Tag(0x0020, 0x0011);
-    pub const INSTANCE_NUMBER: Tag = Tag(0x0020, 0x0013);
-    pub const PATIENT_ORIENTATION: Tag = Tag(0x0020, 0x0020);
-    pub const IMAGE_COMMENTS: Tag = Tag(0x0020, 0x4000);
-    pub const SAMPLES_PER_PIXEL: Tag = Tag(0x0028, 0x0002);
-    pub const PHOTOMETRIC: Tag = Tag(0x0028, 0x0004);
-    pub const NUMBER_OF_FRAMES: Tag = Tag(0x0028, 0x0008);
-    pub const ROWS: Tag = Tag(0x0028, 0x0010);
-    pub const COLUMNS: Tag = Tag(0x0028, 0x0011);
-    pub const BITS_ALLOCATED: Tag = Tag(0x0028, 0x0100);
-    pub const BITS_STORED: Tag = Tag(0x0028, 0x0101);
-    pub const HIGH_BIT: Tag = Tag(0x0028, 0x0102);
-    pub const PIXEL_REPRESENTATION: Tag = Tag(0x0028, 0x0103);
-    pub const RESCALE_INTERCEPT: Tag = Tag(0x0028, 0x1052);
-    pub const RESCALE_SLOPE: Tag = Tag(0x0028, 0x1053);
-    pub const RESCALE_TYPE: Tag = Tag(0x0028, 0x1054);
-    pub const PIXEL_DATA: Tag = Tag(0x7FE0, 0x0010);
-}
+/// Explicit VR Big Endian: retired from the standard (so the dictionary marks it deprecated) but
+/// still found in archives, and read here.
+pub(crate) const EXPLICIT_VR_BIG_ENDIAN: &str = "1.2.840.10008.1.2.2";
 
 /// The `ImageComments` prefix the writer uses for each meaning.
 fn comment_prefix(values: PixelMeaning) -> &'static str {
@@ -115,7 +77,13 @@ pub fn read_dicom(path: &Path) -> Result<XrayImage, XrayIoError> {
         .open_file(path)
         .map_err(|e| bad(format!("not a readable DICOM file: {e}")))?;
     let ts = obj.meta().transfer_syntax().trim_end_matches('\0').trim().to_owned();
-    if ![IMPLICIT_VR_LE, EXPLICIT_VR_LE, EXPLICIT_VR_BE].contains(&ts.as_str()) {
+    if ![
+        uids::IMPLICIT_VR_LITTLE_ENDIAN,
+        uids::EXPLICIT_VR_LITTLE_ENDIAN,
+        EXPLICIT_VR_BIG_ENDIAN,
+    ]
+    .contains(&ts.as_str())
+    {
         return Err(bad(format!(
             "transfer syntax {ts} is not uncompressed (only native pixel data is read)"
         )));
@@ -151,7 +119,7 @@ pub fn read_dicom(path: &Path) -> Result<XrayImage, XrayIoError> {
     if samples != 1 {
         return Err(bad(format!("{samples} samples per pixel; only grayscale (1) is read")));
     }
-    let photometric = text(tag::PHOTOMETRIC).unwrap_or_default();
+    let photometric = text(tag::PHOTOMETRIC_INTERPRETATION).unwrap_or_default();
     if photometric != "MONOCHROME1" && photometric != "MONOCHROME2" {
         return Err(bad(format!(
             "PhotometricInterpretation {photometric:?}; only MONOCHROME1/2 is read"
@@ -178,7 +146,7 @@ pub fn read_dicom(path: &Path) -> Result<XrayImage, XrayIoError> {
     }
     let signed = uint(tag::PIXEL_REPRESENTATION, "PixelRepresentation")? == 1;
 
-    let sdd = opt_f64s(tag::SDD, "DistanceSourceToDetector")?
+    let sdd = opt_f64s(tag::DISTANCE_SOURCE_TO_DETECTOR, "DistanceSourceToDetector")?
         .and_then(|v| v.first().copied())
         .ok_or_else(|| bad("DistanceSourceToDetector (0018,1110) is missing: the SDD is needed".to_owned()))?;
     if !(sdd.is_finite() && sdd > 0.0) {
@@ -262,8 +230,8 @@ pub fn read_dicom(path: &Path) -> Result<XrayImage, XrayIoError> {
     let geometry = CarmGeometry::centred(cols, rows, sr, sdd);
     let angle = |t: Tag, name: &str| opt_f64s(t, name).map(|v| v.and_then(|v| v.first().copied()));
     let positioner = match (
-        angle(tag::PRIMARY_ANGLE, "PositionerPrimaryAngle")?,
-        angle(tag::SECONDARY_ANGLE, "PositionerSecondaryAngle")?,
+        angle(tag::POSITIONER_PRIMARY_ANGLE, "PositionerPrimaryAngle")?,
+        angle(tag::POSITIONER_SECONDARY_ANGLE, "PositionerSecondaryAngle")?,
     ) {
         (Some(primary_deg), Some(secondary_deg)) if primary_deg.is_finite() && secondary_deg.is_finite() => {
             Some(PositionerAngles {
@@ -353,19 +321,19 @@ pub(crate) fn write_dicom(path: &Path, x: &XrayImage) -> Result<(), XrayIoError>
     let empty = |t: Tag, vr: VR| DataElement::new(t, vr, PrimitiveValue::Empty);
     let u16v = |t: Tag, v: u16| DataElement::new(t, VR::US, PrimitiveValue::U16(SmallVec::from_elem(v, 1)));
     let mut elements = vec![
-        s(tag::SOP_CLASS_UID, VR::UI, SECONDARY_CAPTURE),
+        s(tag::SOP_CLASS_UID, VR::UI, uids::SECONDARY_CAPTURE_IMAGE_STORAGE),
         s(tag::SOP_INSTANCE_UID, VR::UI, &format!("{uid}.3")),
         empty(tag::STUDY_DATE, VR::DA),
         empty(tag::STUDY_TIME, VR::TM),
         empty(tag::ACCESSION_NUMBER, VR::SH),
         s(tag::MODALITY, VR::CS, "XA"),
         s(tag::CONVERSION_TYPE, VR::CS, "SYN"),
-        empty(tag::REFERRING_PHYSICIAN, VR::PN),
+        empty(tag::REFERRING_PHYSICIAN_NAME, VR::PN),
         empty(tag::PATIENT_NAME, VR::PN),
         empty(tag::PATIENT_ID, VR::LO),
         empty(tag::PATIENT_BIRTH_DATE, VR::DA),
         empty(tag::PATIENT_SEX, VR::CS),
-        s(tag::SDD, VR::DS, &ds(g.sdd_mm)),
+        s(tag::DISTANCE_SOURCE_TO_DETECTOR, VR::DS, &ds(g.sdd_mm)),
         DataElement::new(
             tag::IMAGER_PIXEL_SPACING,
             VR::DS,
@@ -379,7 +347,7 @@ pub(crate) fn write_dicom(path: &Path, x: &XrayImage) -> Result<(), XrayIoError>
         empty(tag::PATIENT_ORIENTATION, VR::CS),
         s(tag::IMAGE_COMMENTS, VR::LT, &comments),
         u16v(tag::SAMPLES_PER_PIXEL, 1),
-        s(tag::PHOTOMETRIC, VR::CS, "MONOCHROME2"),
+        s(tag::PHOTOMETRIC_INTERPRETATION, VR::CS, "MONOCHROME2"),
         u16v(tag::ROWS, rows),
         u16v(tag::COLUMNS, cols),
         u16v(tag::BITS_ALLOCATED, 16),
@@ -392,8 +360,8 @@ pub(crate) fn write_dicom(path: &Path, x: &XrayImage) -> Result<(), XrayIoError>
         DataElement::new(tag::PIXEL_DATA, VR::OW, PrimitiveValue::U16(SmallVec::from_vec(words))),
     ];
     if let Some(a) = x.metadata.positioner {
-        elements.push(s(tag::PRIMARY_ANGLE, VR::DS, &ds(a.primary_deg)));
-        elements.push(s(tag::SECONDARY_ANGLE, VR::DS, &ds(a.secondary_deg)));
+        elements.push(s(tag::POSITIONER_PRIMARY_ANGLE, VR::DS, &ds(a.primary_deg)));
+        elements.push(s(tag::POSITIONER_SECONDARY_ANGLE, VR::DS, &ds(a.secondary_deg)));
     }
     let obj = InMemDicomObject::from_element_iter(elements);
     let dicom_err = |reason: String| XrayIoError::Dicom {
@@ -401,7 +369,7 @@ pub(crate) fn write_dicom(path: &Path, x: &XrayImage) -> Result<(), XrayIoError>
         reason,
     };
     let file = obj
-        .with_meta(FileMetaTableBuilder::new().transfer_syntax(EXPLICIT_VR_LE))
+        .with_meta(FileMetaTableBuilder::new().transfer_syntax(uids::EXPLICIT_VR_LITTLE_ENDIAN))
         .map_err(|e| dicom_err(format!("cannot build the file meta group: {e}")))?;
     file.write_to_file(path)
         .map_err(|e| dicom_err(format!("cannot write: {e}")))
