@@ -158,7 +158,13 @@ pub struct Candidate {
     pub amplitude: f64,
     /// RMS of the fit's residuals over the fitted peak height `A·R`.
     pub relative_rms: f64,
-    /// `roundness × max(0, 1 − relative_rms/0.25)`, in `[0, 1]`.
+    /// The fit's residual noise level over its RMS, at most 1: the noise level is estimated
+    /// from differences of neighbouring residuals (`1.4826 · median|Δe| / √2`, in which a
+    /// smooth misfit cancels), so white photon noise gives ≈ 1 at any dose and a misfit (an
+    /// edge, a merged blob, a non-spherical feature) less. A residual RMS under 2 % of the
+    /// peak height counts as a perfect fit (1), as does a noise level under that floor.
+    pub fit_quality: f64,
+    /// `roundness × fit_quality`, in `[0, 1]`.
     pub confidence: f64,
 }
 
@@ -308,8 +314,8 @@ fn nelder_mead3(f: &dyn Fn(&[f64; 3]) -> f64, start: [f64; 3], step: [f64; 3], i
 }
 
 /// Fits the projected sphere around a peak (module docs, step 2): `(centre, radius, amplitude,
-/// relative rms)`.
-fn refine_centre(img: &Image, peak: [f64; 2], r: f64) -> Option<([f64; 2], f64, f64, f64)> {
+/// relative rms, fit quality)`.
+fn refine_centre(img: &Image, peak: [f64; 2], r: f64) -> Option<Fit> {
     let half = (2.0 * r).ceil() as isize;
     let (pu, pv) = (peak[0].round() as isize, peak[1].round() as isize);
     let mut px = Vec::new();
@@ -363,8 +369,57 @@ fn refine_centre(img: &Image, peak: [f64; 2], r: f64) -> Option<([f64; 2], f64, 
     let (x, ss) = sphere_fit(&px, &weights, best[0], best[1], best[2])?;
     let wsum: f64 = weights.iter().sum();
     let height = x[3] * best[2];
-    let rel = libm::sqrt(ss / wsum.max(1.0)) / height.abs().max(1e-12);
-    Some(([pu as f64 + best[0], pv as f64 + best[1]], best[2], x[3], rel))
+    let rms = libm::sqrt(ss / wsum.max(1.0));
+    let rel = rms / height.abs().max(1e-12);
+    // The residuals' noise level from neighbour differences (white noise: σ√2 per difference;
+    // a smooth misfit cancels in them), over the pixels the second pass kept.
+    let side = (2 * half + 1) as usize;
+    let mut grid = vec![f64::NAN; side * side];
+    for (&(du, dv, val), &wt) in px.iter().zip(&weights) {
+        if wt > 0.0 {
+            let rho2 = (du - best[0]).powi(2) + (dv - best[1]).powi(2);
+            let sph = libm::sqrt((best[2] * best[2] - rho2).max(0.0));
+            let cell = (dv as isize + half) as usize * side + (du as isize + half) as usize;
+            grid[cell] = val - (x[0] + x[1] * du + x[2] * dv + x[3] * sph);
+        }
+    }
+    let mut diffs = Vec::with_capacity(2 * grid.len());
+    for r in 0..side {
+        for c in 0..side {
+            let e = grid[r * side + c];
+            if c + 1 < side && (e - grid[r * side + c + 1]).is_finite() {
+                diffs.push((e - grid[r * side + c + 1]).abs());
+            }
+            if r + 1 < side && (e - grid[(r + 1) * side + c]).is_finite() {
+                diffs.push((e - grid[(r + 1) * side + c]).abs());
+            }
+        }
+    }
+    let noise = 1.4826 * median(&mut diffs) / core::f64::consts::SQRT_2;
+    // A residual below 2 % of the peak height is a good fit whatever its structure (noise-free
+    // images, DRRs).
+    let floor = 0.02 * height.abs();
+    let fit_quality = if rms > floor {
+        (noise.max(floor) / rms).min(1.0)
+    } else {
+        1.0
+    };
+    Some(Fit {
+        centre: [pu as f64 + best[0], pv as f64 + best[1]],
+        radius: best[2],
+        amplitude: x[3],
+        relative_rms: rel,
+        fit_quality,
+    })
+}
+
+/// The sphere fit of one blob.
+struct Fit {
+    centre: [f64; 2],
+    radius: f64,
+    amplitude: f64,
+    relative_rms: f64,
+    fit_quality: f64,
 }
 
 /// Finds BB-like blobs of expected radius `radius_px` (module docs, steps 1–2), strongest first.
@@ -472,7 +527,14 @@ pub fn find_blobs(img: &Image, radius_px: f64, settings: &DetectSettings) -> Res
             xf + sub(resp[i - 1], resp[i], resp[i + 1]),
             yf + sub(resp[i - w], resp[i], resp[i + w]),
         ];
-        let Some((centre, rad, amp, rel)) = refine_centre(img, start, radius_px) else {
+        let Some(Fit {
+            centre,
+            radius: rad,
+            amplitude: amp,
+            relative_rms: rel,
+            fit_quality,
+        }) = refine_centre(img, start, radius_px)
+        else {
             continue;
         };
         if !(amp > 0.0 && rad > radius_px / 1.6 && rad < radius_px * 1.6) {
@@ -481,7 +543,7 @@ pub fn find_blobs(img: &Image, radius_px: f64, settings: &DetectSettings) -> Res
         if (centre[0] - start[0]).abs() > radius_px || (centre[1] - start[1]).abs() > radius_px {
             continue;
         }
-        let confidence = (roundness * (1.0 - rel / 0.25).max(0.0)).clamp(0.0, 1.0);
+        let confidence = (roundness * fit_quality).clamp(0.0, 1.0);
         out.push(Candidate {
             centre_px: centre,
             response: v,
@@ -489,6 +551,7 @@ pub fn find_blobs(img: &Image, radius_px: f64, settings: &DetectSettings) -> Res
             radius_px: rad,
             amplitude: amp,
             relative_rms: rel,
+            fit_quality,
             confidence,
         });
     }
@@ -703,6 +766,50 @@ pub fn detect_bbs(
     })
 }
 
+/// Smallest normalised volume `|det M| / (|m₁||m₂||m₃|)` of the sample's three model
+/// difference vectors for which [`affine_plausible`] judges it; flatter samples pass unjudged.
+const AFFINE_MIN_VOLUME: f64 = 0.1;
+/// Largest ratio of the affine camera's two row norms (1 for a scaled orthographic camera).
+const AFFINE_MAX_ROW_RATIO: f64 = 1.5;
+/// Largest |cos| of the angle between the affine camera's rows (0 for a scaled orthographic camera).
+const AFFINE_MAX_ROW_COS: f64 = 0.35;
+
+/// The RANSAC's cheap pre-test of a 4-correspondence sample, before EPnP: the affine camera
+/// `p_i − p_0 = A (X_i − X_0)` through the sample (exact for four points) must be close to a
+/// scaled orthographic one — rows of near-equal norm, near-orthogonal — as the device's
+/// projection is (40 mm across at ≈ 700 mm: perspective departs from it by a few per cent).
+/// A random mislabelled sample gives an arbitrary `A` and is rejected without the EPnP.
+/// Samples whose model points are nearly coplanar (normalised volume below
+/// [`AFFINE_MIN_VOLUME`], where `A` is ill-conditioned) are passed on to the EPnP unjudged.
+fn affine_plausible(points: &[Point<Device>], pixels: &[[f64; 2]]) -> bool {
+    let d = |i: usize| points[i].coords.coords - points[0].coords.coords;
+    let m = nalgebra::Matrix3::from_rows(&[d(1).transpose(), d(2).transpose(), d(3).transpose()]);
+    let norms = d(1).norm() * d(2).norm() * d(3).norm();
+    if !(m.determinant().abs() >= AFFINE_MIN_VOLUME * norms) {
+        return true;
+    }
+    let Some(inv) = m.try_inverse() else {
+        return true;
+    };
+    let du = nalgebra::Vector3::new(
+        pixels[1][0] - pixels[0][0],
+        pixels[2][0] - pixels[0][0],
+        pixels[3][0] - pixels[0][0],
+    );
+    let dv = nalgebra::Vector3::new(
+        pixels[1][1] - pixels[0][1],
+        pixels[2][1] - pixels[0][1],
+        pixels[3][1] - pixels[0][1],
+    );
+    let (a1, a2) = (inv * du, inv * dv);
+    let (n1, n2) = (a1.norm(), a2.norm());
+    if !(n1 > 0.0 && n2 > 0.0) {
+        return false;
+    }
+    let ratio = n1.max(n2) / n1.min(n2);
+    ratio <= AFFINE_MAX_ROW_RATIO && (a1.dot(&a2) / (n1 * n2)).abs() <= AFFINE_MAX_ROW_COS
+}
+
 type Projector<'a> = dyn Fn(&Pose<Carm, Device>) -> Vec<Option<[f64; 2]>> + 'a;
 
 fn ransac(
@@ -736,6 +843,9 @@ fn ransac(
         let mi = pick4(&mut rng, n);
         let points: Vec<Point<Device>> = mi.iter().map(|&k| model_bbs[k]).collect();
         let pixels: Vec<[f64; 2]> = bi.iter().map(|&j| blobs[j].centre_px).collect();
+        if !affine_plausible(&points, &pixels) {
+            continue;
+        }
         let Ok(pose) = pnp::epnp(camera, &points, &pixels) else {
             continue;
         };

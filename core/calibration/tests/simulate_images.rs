@@ -2,22 +2,43 @@
 //! ([`BbSource::Images`]) instead of Gaussian noise on the projected centres.
 //!
 //! Measured: `cargo test --release -p foramen-calibration --test simulate_images -- --include-ignored --nocapture`
-//! (seeds 1–8; the default run checks seeds 1 and 2).
+//! (seeds 1–8 at full size; the default run checks one reduced run, in seconds).
 
 use foramen_calibration::simulate::{BbSource, SimulationReport, SimulationSettings, run};
 use foramen_calibration::synthetic::Background;
+use foramen_imaging::CarmGeometry;
 
-fn images(seed: u64) -> SimulationReport {
+fn images(settings: SimulationSettings) -> SimulationReport {
     let report = run(&SimulationSettings {
-        seed,
         bb_source: BbSource::Images {
             background: Background::SoftTissue,
         },
-        ..SimulationSettings::default()
+        ..settings
     })
     .unwrap();
     eprintln!("{report}");
     report
+}
+
+/// The paper's set-up: 30 stations and 6 needle images on the full 1536 × 1536 detector.
+fn full(seed: u64) -> SimulationReport {
+    images(SimulationSettings {
+        seed,
+        ..SimulationSettings::default()
+    })
+}
+
+/// The reduced run CI affords: 10 stations and 6 needle images on a centred 768 × 1152 window
+/// of the same detector (same pixel pitch and SDD, so the BBs look the same), the device shifts
+/// reduced to ±10 mm so that it stays inside the window.
+fn reduced(seed: u64) -> SimulationReport {
+    images(SimulationSettings {
+        seed,
+        configurations: 10,
+        translation_range_mm: 10.0,
+        camera: CarmGeometry::centred(768, 1152, 0.194, 1020.0),
+        ..SimulationSettings::default()
+    })
 }
 
 fn check(seed: u64, r: &SimulationReport) {
@@ -44,15 +65,13 @@ fn check(seed: u64, r: &SimulationReport) {
 
 #[test]
 fn the_image_based_simulated_calibration_meets_the_targets() {
-    for seed in [1, 2] {
-        check(seed, &images(seed));
-    }
+    check(1, &reduced(1));
 }
 
 #[test]
 #[ignore = "about 2 minutes per seed on two cores; the measurement for docs/calibration.md"]
 fn the_image_based_simulated_calibration_over_eight_seeds() {
     for seed in 1..=8 {
-        check(seed, &images(seed));
+        check(seed, &full(seed));
     }
 }
