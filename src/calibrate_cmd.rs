@@ -791,3 +791,117 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
+
+/// What `foramen simulate --calibration` gives the controller.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum CalibrationSpec {
+    /// The simulated OR's true chain (no calibration error).
+    Truth,
+    /// core/calibration's simulated calibration against the OR's true chain, BB centres with
+    /// Gaussian noise (0.5 px), seeded from the scenario seed.
+    Simulate,
+    /// The same with the BBs detected in simulated images (about a minute per procedure).
+    SimulateImages,
+    /// A calibration file.
+    File(PathBuf),
+}
+
+impl std::str::FromStr for CalibrationSpec {
+    type Err = std::convert::Infallible;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(match s {
+            "truth" => Self::Truth,
+            "simulate" => Self::Simulate,
+            "simulate-images" => Self::SimulateImages,
+            path => Self::File(PathBuf::from(path)),
+        })
+    }
+}
+
+/// The controller's calibration for a simulated procedure (`None`: the truth).
+///
+/// # Errors
+///
+/// The file's or the simulation's error, naming the file and the field.
+pub fn procedure_calibration(
+    spec: &CalibrationSpec,
+    cfg: &foramen_sim::ScenarioConfig,
+) -> Result<Option<foramen_sim::calibration::ControllerCalibration>, foramen_sim::calibration::CalibrationError> {
+    let bounds = foramen_calibration::CalibrationBounds::default();
+    let gaussian = BbSource::Gaussian;
+    let images = BbSource::Images {
+        background: Background::SoftTissue,
+    };
+    Ok(Some(match spec {
+        CalibrationSpec::Truth => return Ok(None),
+        CalibrationSpec::Simulate => foramen_sim::calibration::simulated_calibration(cfg, gaussian, &bounds)?,
+        CalibrationSpec::SimulateImages => foramen_sim::calibration::simulated_calibration(cfg, images, &bounds)?,
+        CalibrationSpec::File(path) => foramen_sim::calibration::load_calibration_file(path, &bounds)?,
+    }))
+}
+
+/// The calibration's lines in the `foramen simulate` report: where it came from, its SHA-256,
+/// its eq. 6 residual, and how far its needle tip is from the OR's true tip.
+#[must_use]
+pub fn describe_procedure_calibration(c: Option<&foramen_sim::calibration::ControllerCalibration>) -> String {
+    let Some(c) = c else {
+        return "calibration: the simulated OR's true chain (no calibration error)".to_string();
+    };
+    let mut s = format!("calibration: {} (sha256 {})", c.source, c.sha256);
+    let r = &c.file.residuals;
+    let _ = write!(
+        s,
+        "\n  needle tip / base 2D residual {:.3} / {:.3} mm mean",
+        r.needle_tip.mean_mm, r.needle_base.mean_mm
+    );
+    if let Some(t) = &r.tip_error {
+        let _ = write!(
+            s,
+            ", eq. 6 tip error {:.3} ± {:.3} mm (max {:.3}, {} stations)",
+            t.mean_mm, t.std_mm, t.max_mm, t.count
+        );
+    }
+    let truth = foramen_sim::true_chain();
+    if let (Ok(mft), Ok(ffm)) = (
+        c.controller.marker_from_tip.validate(),
+        c.controller.flange_from_marker.validate(),
+    ) {
+        let tip = (ffm * mft).origin();
+        let _ = write!(
+            s,
+            "\n  calibrated tip vs the true tip, in the flange: {:.3} mm",
+            tip.distance(&truth.flange_from_tip.origin())
+        );
+    }
+    if let Some(rep) = &c.report {
+        let _ = write!(
+            s,
+            "\n  simulated calibration (seed {}): tip in the robot base through the whole chain vs truth {:.3} ± {:.3} mm",
+            rep.settings.seed, rep.robot_chain_tip_error_mm.mean, rep.robot_chain_tip_error_mm.std
+        );
+    }
+    s
+}
+
+/// Records the calibration in the procedure log's provenance: the file attached as
+/// `calibration.json` (its exact text), its SHA-256 and source in `calibration.sha256` and
+/// `calibration.source`, and a simulated calibration's seed as `seed.calibration`.
+pub fn record_procedure_calibration(
+    meta: &mut foramen_logs::LogMeta,
+    c: Option<&foramen_sim::calibration::ControllerCalibration>,
+) {
+    let Some(c) = c else {
+        meta.extra.insert("calibration.source".into(), "truth".into());
+        return;
+    };
+    meta.extra.insert("calibration.source".into(), c.source.clone());
+    meta.extra.insert("calibration.sha256".into(), c.sha256.clone());
+    if let Some(r) = &c.report {
+        meta.seeds.insert("calibration".into(), r.settings.seed.to_string());
+    }
+    meta.attachments.push((
+        "calibration.json".into(),
+        "application/json".into(),
+        c.json.clone().into_bytes(),
+    ));
+}

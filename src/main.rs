@@ -155,6 +155,11 @@ struct SimulateArgs {
     /// Run at most this many times faster than real time (default: as fast as possible).
     #[arg(long)]
     pace: Option<f64>,
+    /// The controller's calibration: `truth` (the OR's true chain), `simulate` (the simulated
+    /// calibration against it, seeded from the scenario seed), `simulate-images` (the same with
+    /// BBs detected in simulated images, about a minute) or a calibration file (JSON).
+    #[arg(long, default_value = "truth")]
+    calibration: calibrate_cmd::CalibrationSpec,
 }
 
 fn main() -> ExitCode {
@@ -482,7 +487,15 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
     let mut errors = Vec::new();
     for k in 0..args.runs {
         let seed = args.seed + u64::from(k);
-        let cfg = scenario_config(args, seed);
+        let mut cfg = scenario_config(args, seed);
+        let calibration = match calibrate_cmd::procedure_calibration(&args.calibration, &cfg) {
+            Ok(c) => c,
+            Err(e) => {
+                eprintln!("error: calibration: {e}");
+                return ExitCode::FAILURE;
+            }
+        };
+        cfg.calibration = calibration.as_ref().map(|c| c.controller.clone());
         tracing::info!(seed, "simulated procedure starting");
         let wall = Instant::now();
         let mut scenario = Scenario::new(cfg.clone());
@@ -510,6 +523,7 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
                     }
                 ),
             );
+            calibrate_cmd::record_procedure_calibration(&mut meta, calibration.as_ref());
             let plan_json = format!("{:?}", scenario.plan());
             meta.attachments
                 .push(("plan.txt".into(), "text/plain".into(), plan_json.into_bytes()));
@@ -534,6 +548,10 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
         let outcome = scenario.run();
         let elapsed = wall.elapsed();
         print_report(&outcome, elapsed.as_secs_f64());
+        outln!(
+            "{}",
+            calibrate_cmd::describe_procedure_calibration(calibration.as_ref())
+        );
         if let Some(sink) = scenario.sink.take() {
             all_ok &= finish_log(sink, &path);
         }

@@ -1,8 +1,10 @@
 //! The calibration file: a versioned JSON record of the needle points, the two hand-eye
 //! transforms, their residual summaries and where they came from.
 //!
-//! Poses are written as `{"translation": [x, y, z], "rotation_wxyz": [w, x, y, z]}` (mm) and
-//! points as `[x, y, z]` (mm, device frame), in serde_json's shortest round-trip decimal form.
+//! Poses are written as `{"to": "RB", "from": "Tracker", "translation": [x, y, z],
+//! "rotation_wxyz": [w, x, y, z]}` (mm; `to`/`from` the frames' short names,
+//! [`foramen_geometry::Frame::NAME`]: the pose maps `from` coordinates into `to`) and points
+//! as `[x, y, z]` (mm, device frame), in serde_json's shortest round-trip decimal form.
 //! A file written and read back agrees to within a few ulps, not bit for bit: the workspace's
 //! serde_json parses floats with its fast (not correctly rounded) parser — its
 //! `float_roundtrip` feature is off, and enabling it here would change every crate's parsing
@@ -13,20 +15,33 @@
 //! 1. the text is JSON with a `version` this build reads ([`CALIBRATION_VERSION`]), before any
 //!    other field is looked at, so that a future format is reported as such;
 //! 2. the fields parse;
-//! 3. every pose is a proper rigid transform (finite, unit quaternion within
+//! 3. every pose declares the frames its field stands for, so that the file's poses chain
+//!    `RB ← Tracker` (robot hand-eye `Y`), `Flange ← DF` (robot hand-eye `X`), `D ← DF`
+//!    (device hand-eye `X⁻¹`) and the needle points lie in `D` — an inverted or misplaced
+//!    transform is refused by field ([`CalibrationFileError::FramesDoNotChain`]);
+//! 4. every pose is a proper rigid transform (finite, unit quaternion within
 //!    [`foramen_geometry::pose::UNIT_QUATERNION_TOLERANCE`]) and every point finite;
-//! 4. every residual is finite and ≥ 0 and within the [`CalibrationBounds`].
+//! 5. every residual is finite and ≥ 0 and within the [`CalibrationBounds`].
+//!
+//! [`Calibration::to_controller`] turns a loaded calibration into the controller's
+//! [`foramen_controller::config::Calibration`] (typed poses throughout).
+//!
+//! Version history: 1 — needle, `device_from_marker`, `flange_from_marker`; 2 — adds
+//! `robot_base_from_tracker` (without which the controller's chain does not close) and the
+//! declared frames of every pose. Version 1 files are refused (recalibrate or add the fields).
 
 use std::path::{Path, PathBuf};
 
-use foramen_geometry::{Carm, Device, DeviceMarker, Flange, Point, Pose, PoseError, RawPose, RobotBase, Tracker};
+use foramen_geometry::{
+    Carm, Device, DeviceMarker, Flange, Frame, NeedleTip, Point, Pose, PoseError, RawPose, RobotBase, Tracker,
+};
 use serde::{Deserialize, Serialize};
 
 use crate::handeye::{HandEyeCalibration, ResidualSummary};
 use crate::needle::{NeedleCalibration, PointEstimate};
 
 /// The calibration file format version this build writes and reads.
-pub const CALIBRATION_VERSION: u32 = 1;
+pub const CALIBRATION_VERSION: u32 = 2;
 
 /// The calibrated needle in the device frame `D` (mm).
 #[derive(Copy, Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -106,7 +121,7 @@ pub struct Provenance {
 }
 
 /// A complete system calibration (paper §II-B).
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct Calibration {
     /// File format version ([`CALIBRATION_VERSION`]).
     pub version: u32,
@@ -116,29 +131,75 @@ pub struct Calibration {
     pub device_from_marker: Pose<Device, DeviceMarker>,
     /// `T^{Flange}_{DF}`: the marker body in the robot flange frame.
     pub flange_from_marker: Pose<Flange, DeviceMarker>,
+    /// `T^{RB}_{Tracker}`: the tracker in the robot base (the robot hand-eye's `Y`; valid while
+    /// neither moves).
+    pub robot_base_from_tracker: Pose<RobotBase, Tracker>,
     /// Residual summaries.
     pub residuals: CalibrationResiduals,
     /// Provenance.
     pub provenance: Provenance,
 }
 
-/// The wire form read before validation: poses raw, so that a bad one is reported by field.
-#[derive(Deserialize)]
+/// A pose as written: its frames' names, then the raw transform.
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FramedPose {
+    to: String,
+    from: String,
+    translation: [f64; 3],
+    rotation_wxyz: [f64; 4],
+}
+
+impl FramedPose {
+    fn of<To: Frame, From: Frame>(p: &Pose<To, From>) -> Self {
+        let raw = p.to_raw();
+        Self {
+            to: To::NAME.to_string(),
+            from: From::NAME.to_string(),
+            translation: raw.translation,
+            rotation_wxyz: raw.rotation_wxyz,
+        }
+    }
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct WireNeedle {
+    frame: String,
+    tip: [f64; 3],
+    base: [f64; 3],
+}
+
+/// The wire form: poses raw with their declared frames, so that a bad one is reported by field.
+#[derive(Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct CalibrationWire {
     version: u32,
     needle: WireNeedle,
-    device_from_marker: RawPose<Device, DeviceMarker>,
-    flange_from_marker: RawPose<Flange, DeviceMarker>,
+    device_from_marker: FramedPose,
+    flange_from_marker: FramedPose,
+    robot_base_from_tracker: FramedPose,
     residuals: CalibrationResiduals,
     provenance: Provenance,
 }
 
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct WireNeedle {
-    tip: [f64; 3],
-    base: [f64; 3],
+impl Serialize for Calibration {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        CalibrationWire {
+            version: self.version,
+            needle: WireNeedle {
+                frame: Device::NAME.to_string(),
+                tip: self.needle.tip.to_array(),
+                base: self.needle.base.to_array(),
+            },
+            device_from_marker: FramedPose::of(&self.device_from_marker),
+            flange_from_marker: FramedPose::of(&self.flange_from_marker),
+            robot_base_from_tracker: FramedPose::of(&self.robot_base_from_tracker),
+            residuals: self.residuals,
+            provenance: self.provenance.clone(),
+        }
+        .serialize(s)
+    }
 }
 
 /// The largest residuals a calibration may have to be loaded. The defaults accept the paper's
@@ -218,6 +279,29 @@ pub enum CalibrationFileError {
         /// What is wrong.
         reason: PoseError,
     },
+    /// A pose's declared frames are not those of its field (an inverted or misplaced
+    /// transform), or the needle points are not declared in the device frame.
+    #[error(
+        "{origin}: {field} maps {declared}, but the chain needs {expected} there (inverted or misplaced transform?)"
+    )]
+    FramesDoNotChain {
+        /// The file (or `"<string>"`).
+        origin: String,
+        /// The field.
+        field: &'static str,
+        /// The frames as declared (`"from → to"`).
+        declared: String,
+        /// The frames the chain needs there.
+        expected: String,
+    },
+    /// The needle tip and base coincide, so the needle has no axis.
+    #[error("{origin}: needle.tip and needle.base coincide ({tip:?}): the needle has no axis")]
+    NeedleWithoutAxis {
+        /// The file (or `"<string>"`).
+        origin: String,
+        /// The tip (mm, `D`).
+        tip: [f64; 3],
+    },
     /// A point or residual is NaN, infinite or negative.
     #[error("{origin}: {field} = {value} is not a finite, non-negative value")]
     BadValue {
@@ -263,7 +347,8 @@ fn needle_summary(p: &PointEstimate) -> NeedleResidualSummary {
 impl Calibration {
     /// Assembles a calibration from the three calibrations' results, keeping each hand-eye's
     /// [`HandEyeCalibration::best`] estimate: `device_from_marker` is the inverse of the device
-    /// calibration's `X = T^{DF}_D`, `flange_from_marker` the robot calibration's `X`.
+    /// calibration's `X = T^{DF}_D`, `flange_from_marker` the robot calibration's `X`,
+    /// `robot_base_from_tracker` its `Y`.
     /// `tip_errors` are the eq. 6 distances of the kept device estimate
     /// ([`crate::chain::eq6_tip_errors`]), where they were computed.
     #[must_use]
@@ -293,6 +378,7 @@ impl Calibration {
             },
             device_from_marker: d.x.inverse(),
             flange_from_marker: r.x,
+            robot_base_from_tracker: r.y,
             residuals: CalibrationResiduals {
                 needle_tip: needle_summary(&needle.tip),
                 needle_base: needle_summary(&needle.base),
@@ -308,6 +394,30 @@ impl Calibration {
             },
             provenance,
         }
+    }
+
+    /// The controller's calibration of the chain (paper Fig. 3a) from this file, typed
+    /// throughout: `rb_from_tracker` = `robot_base_from_tracker`, `flange_from_marker` as is,
+    /// `marker_from_device` = `device_from_marker⁻¹`, and `marker_from_tip` =
+    /// `marker_from_device · T^D_{Tip}` with `T^D_{Tip}` the calibrated needle
+    /// ([`crate::chain::needle_pose`]: origin at the tip, +z from the base to the tip).
+    ///
+    /// # Errors
+    ///
+    /// [`CalibrationFileError::NeedleWithoutAxis`] when the needle tip and base coincide.
+    pub fn to_controller(&self) -> Result<foramen_controller::config::Calibration, CalibrationFileError> {
+        let device_from_tip: Pose<Device, NeedleTip> =
+            crate::chain::needle_pose(self).ok_or_else(|| CalibrationFileError::NeedleWithoutAxis {
+                origin: self.provenance.data_source.clone(),
+                tip: self.needle.tip.to_array(),
+            })?;
+        let marker_from_device: Pose<DeviceMarker, Device> = self.device_from_marker.inverse();
+        Ok(foramen_controller::config::Calibration {
+            rb_from_tracker: self.robot_base_from_tracker.to_raw(),
+            flange_from_marker: self.flange_from_marker.to_raw(),
+            marker_from_device: marker_from_device.to_raw(),
+            marker_from_tip: (marker_from_device * device_from_tip).to_raw(),
+        })
     }
 
     /// The JSON text (pretty-printed).
@@ -353,6 +463,16 @@ impl Calibration {
         Self::parse(text, "<string>", bounds)
     }
 
+    /// [`Calibration::from_json`] with the errors naming `origin` (e.g. the file the text was
+    /// read from) instead of `"<string>"`.
+    ///
+    /// # Errors
+    ///
+    /// Any [`CalibrationFileError`] but `Io`.
+    pub fn from_json_named(text: &str, origin: &str, bounds: &CalibrationBounds) -> Result<Self, CalibrationFileError> {
+        Self::parse(text, origin, bounds)
+    }
+
     fn parse(text: &str, origin: &str, bounds: &CalibrationBounds) -> Result<Self, CalibrationFileError> {
         check_bounds(bounds)?;
         let json_err = |source| CalibrationFileError::Json {
@@ -369,24 +489,17 @@ impl Calibration {
             });
         }
         let wire: CalibrationWire = serde_json::from_value(value).map_err(json_err)?;
-        let bad_pose = |field: &'static str, raw: &dyn Fn() -> ([f64; 3], [f64; 4]), reason: PoseError| {
-            let (translation, rotation_wxyz) = raw();
-            CalibrationFileError::BadPose {
+        let device_from_marker = framed(origin, "device_from_marker", &wire.device_from_marker)?;
+        let flange_from_marker = framed(origin, "flange_from_marker", &wire.flange_from_marker)?;
+        let robot_base_from_tracker = framed(origin, "robot_base_from_tracker", &wire.robot_base_from_tracker)?;
+        if wire.needle.frame != Device::NAME {
+            return Err(CalibrationFileError::FramesDoNotChain {
                 origin: origin.to_string(),
-                field,
-                translation,
-                rotation_wxyz,
-                reason,
-            }
-        };
-        let dfm = wire.device_from_marker;
-        let device_from_marker = dfm
-            .validate()
-            .map_err(|e| bad_pose("device_from_marker", &|| (dfm.translation, dfm.rotation_wxyz), e))?;
-        let ffm = wire.flange_from_marker;
-        let flange_from_marker = ffm
-            .validate()
-            .map_err(|e| bad_pose("flange_from_marker", &|| (ffm.translation, ffm.rotation_wxyz), e))?;
+                field: "needle.frame",
+                declared: format!("points in {}", wire.needle.frame),
+                expected: format!("points in {}", Device::NAME),
+            });
+        }
         let bad = |field: String, value: f64| CalibrationFileError::BadValue {
             origin: origin.to_string(),
             field,
@@ -407,6 +520,7 @@ impl Calibration {
             },
             device_from_marker,
             flange_from_marker,
+            robot_base_from_tracker,
             residuals: wire.residuals,
             provenance: wire.provenance,
         };
@@ -497,6 +611,31 @@ impl Calibration {
         }
         Ok(())
     }
+}
+
+/// A pose field: its declared frames checked against the field's, then its rigidity.
+fn framed<To: Frame, From: Frame>(
+    origin: &str,
+    field: &'static str,
+    p: &FramedPose,
+) -> Result<Pose<To, From>, CalibrationFileError> {
+    if p.to != To::NAME || p.from != From::NAME {
+        return Err(CalibrationFileError::FramesDoNotChain {
+            origin: origin.to_string(),
+            field,
+            declared: format!("{} → {}", p.from, p.to),
+            expected: format!("{} → {}", From::NAME, To::NAME),
+        });
+    }
+    RawPose::<To, From>::new(p.translation, p.rotation_wxyz)
+        .validate()
+        .map_err(|reason| CalibrationFileError::BadPose {
+            origin: origin.to_string(),
+            field,
+            translation: p.translation,
+            rotation_wxyz: p.rotation_wxyz,
+            reason,
+        })
 }
 
 fn check_bounds(b: &CalibrationBounds) -> Result<(), CalibrationFileError> {

@@ -5,7 +5,8 @@
 //! 1. **Ground truth.** Uniformly random rotations (normalised 4D Gaussians) for
 //!    `T^{DF}_D` (translation 80 mm in a random direction: the marker body beside the
 //!    injector), `T^{Tracker}_{Carm}` (1500 mm), `T^{Flange}_{DF}` (150 mm) and
-//!    `T^{RB}_{Tracker}` (2000 mm).
+//!    `T^{RB}_{Tracker}` (2000 mm); with [`SimulationSettings::truth`] all but
+//!    `T^{Tracker}_{Carm}` are replaced by the given ones (after being drawn).
 //! 2. **Hand-eye stations** ([`SimulationSettings::configurations`], the paper's 30, the C-arm
 //!    and the tracker static). The device pose in the C-arm is drawn about a nominal pose that
 //!    looks through the housing's large faces (device `+y` along the beam, the needle pointing
@@ -106,6 +107,22 @@ pub struct SimulationSettings {
     pub needle: NeedleSettings,
     /// The date written to the calibration's provenance (given, never read from the clock).
     pub date: String,
+    /// A given ground truth (e.g. a simulated operating room's true chain) instead of the
+    /// random one; the random poses are drawn all the same, so the rest of the run sees the
+    /// same random numbers.
+    pub truth: Option<GroundTruth>,
+}
+
+/// A ground truth for [`run`]: the chain the calibration should recover. `T^{Tracker}_{Carm}`
+/// (where the C-arm stands during the calibration) stays random.
+#[derive(Copy, Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GroundTruth {
+    /// `T^{DF}_D`: the device model in the marker frame.
+    pub marker_from_device: Pose<DeviceMarker, Device>,
+    /// `T^{Flange}_{DF}`: the marker body on the flange.
+    pub flange_from_marker: Pose<Flange, DeviceMarker>,
+    /// `T^{RB}_{Tracker}`: the tracker in the robot base.
+    pub robot_base_from_tracker: Pose<RobotBase, Tracker>,
 }
 
 impl Default for SimulationSettings {
@@ -132,6 +149,7 @@ impl Default for SimulationSettings {
             hand_eye: HandEyeSettings::default(),
             needle: NeedleSettings::default(),
             date: "simulation".to_string(),
+            truth: None,
         }
     }
 }
@@ -693,6 +711,10 @@ pub fn run_with_progress(
     let y_dev: Pose<Tracker, Carm> = random_pose(&mut rng, 1500.0);
     let x_rob: Pose<Flange, DeviceMarker> = random_pose(&mut rng, 150.0);
     let y_rob: Pose<RobotBase, Tracker> = random_pose(&mut rng, 2000.0);
+    let (x_dev, x_rob, y_rob) = match &s.truth {
+        Some(t) => (t.marker_from_device, t.flange_from_marker, t.robot_base_from_tracker),
+        None => (x_dev, x_rob, y_rob),
+    };
 
     // 2. Stations.
     let n = s.configurations;

@@ -70,11 +70,17 @@ fn a_calibration_round_trips_to_a_few_ulps() {
 fn an_unknown_or_missing_version_is_refused() {
     let cal = calibration();
     let b = CalibrationBounds::default();
-    for (version, shown) in [(json!(2), "2"), (json!("1"), "\"1\""), (json!(null), "null")] {
+    // Version 1 lacked robot_base_from_tracker and the declared frames: refused as such.
+    for (version, shown) in [
+        (json!(1), "1"),
+        (json!(3), "3"),
+        (json!("2"), "\"2\""),
+        (json!(null), "null"),
+    ] {
         let text = with(&cal, |v| v["version"] = version);
         match Calibration::from_json(&text, &b).unwrap_err() {
             CalibrationFileError::UnknownVersion { found, supported, .. } => {
-                assert_eq!((found.as_str(), supported), (shown, 1));
+                assert_eq!((found.as_str(), supported), (shown, 2));
             }
             e => panic!("expected UnknownVersion, got {e:?}"),
         }
@@ -196,5 +202,85 @@ fn unknown_fields_and_unreadable_files_are_refused() {
     assert!(matches!(
         Calibration::load(&missing, &CalibrationBounds::default()).unwrap_err(),
         CalibrationFileError::Io { .. }
+    ));
+}
+
+#[test]
+fn poses_whose_frames_do_not_chain_are_refused_by_field() {
+    let cal = calibration();
+    let b = CalibrationBounds::default();
+    // An inverted transform written into a field: its declared frames give it away.
+    let text = with(&cal, |v| {
+        v["flange_from_marker"]["to"] = json!("DF");
+        v["flange_from_marker"]["from"] = json!("Flange");
+    });
+    let err = Calibration::from_json(&text, &b).unwrap_err();
+    let msg = err.to_string();
+    match err {
+        CalibrationFileError::FramesDoNotChain {
+            field,
+            declared,
+            expected,
+            ..
+        } => {
+            assert_eq!(field, "flange_from_marker");
+            assert_eq!(declared, "Flange → DF");
+            assert_eq!(expected, "DF → Flange");
+        }
+        e => panic!("expected FramesDoNotChain, got {e:?}"),
+    }
+    assert!(msg.contains("flange_from_marker") && msg.contains("inverted"), "{msg}");
+    let text = with(&cal, |v| v["robot_base_from_tracker"]["from"] = json!("Carm"));
+    assert!(matches!(
+        Calibration::from_json(&text, &b).unwrap_err(),
+        CalibrationFileError::FramesDoNotChain {
+            field: "robot_base_from_tracker",
+            ..
+        }
+    ));
+    let text = with(&cal, |v| v["needle"]["frame"] = json!("Tip"));
+    assert!(matches!(
+        Calibration::from_json(&text, &b).unwrap_err(),
+        CalibrationFileError::FramesDoNotChain {
+            field: "needle.frame",
+            ..
+        }
+    ));
+    // A missing pose (a version-1 body under version 2) is a parse error naming the field.
+    let text = with(&cal, |v| {
+        v.as_object_mut().unwrap().remove("robot_base_from_tracker");
+    });
+    let msg = Calibration::from_json(&text, &b).unwrap_err().to_string();
+    assert!(msg.contains("robot_base_from_tracker"), "{msg}");
+}
+
+#[test]
+fn the_file_gives_the_controller_its_chain() {
+    let cal = calibration();
+    let c = cal.to_controller().unwrap();
+    let rb_from_tracker = c.rb_from_tracker.validate().unwrap();
+    let flange_from_marker = c.flange_from_marker.validate().unwrap();
+    let marker_from_device = c.marker_from_device.validate().unwrap();
+    let marker_from_tip = c.marker_from_tip.validate().unwrap();
+    // Equal up to the renormalisation of the quaternion on validation (a few ulps).
+    for (dt, dr) in [
+        rb_from_tracker.difference(&cal.robot_base_from_tracker),
+        flange_from_marker.difference(&cal.flange_from_marker),
+        marker_from_device.difference(&cal.device_from_marker.inverse()),
+    ] {
+        assert!(dt < 1e-9 && dr < 1e-12, "{dt} {dr}");
+    }
+    // The tip frame's origin is the calibrated tip, its +z the needle's direction.
+    let tip = (cal.device_from_marker * marker_from_tip).origin();
+    assert!(tip.distance(&cal.needle.tip) < 1e-9);
+    let z = (cal.device_from_marker * marker_from_tip).rotation() * nalgebra::Vector3::z();
+    let axis = (cal.needle.tip.coords - cal.needle.base.coords).normalize();
+    assert!((z - axis).norm() < 1e-9);
+    // A needle without an axis is refused.
+    let mut flat = cal.clone();
+    flat.needle.base = flat.needle.tip;
+    assert!(matches!(
+        flat.to_controller().unwrap_err(),
+        CalibrationFileError::NeedleWithoutAxis { .. }
     ));
 }

@@ -12,6 +12,10 @@
 //! registration replaces it.
 #![forbid(unsafe_code)]
 
+pub mod calibration;
 pub mod world;
 
-pub use world::{Fault, Input, RegistrationSource, RunOutcome, Scenario, ScenarioConfig, StepSink, TargetOutcome};
+pub use world::{
+    Fault, Input, RegistrationSource, RunOutcome, Scenario, ScenarioConfig, StepSink, TargetOutcome, TrueChain,
+    true_chain,
+};

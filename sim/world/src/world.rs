@@ -1,6 +1,6 @@
 //! The simulated world and its discrete-event loop.
 
-use foramen_controller::config::{ControllerConfig, Plan, PlanTarget, Side};
+use foramen_controller::config::{Calibration, ControllerConfig, Plan, PlanTarget, Side};
 use foramen_controller::event::{
     Event, ImageArrived, InjectorState, Operator, RegisteredObject, RegistrationMetrics, RegistrationResult, RobotMode,
     RobotState, TrackerSample,
@@ -9,7 +9,7 @@ use foramen_controller::kinematics::{DhParams, Kinematics, RobotModel};
 use foramen_controller::output::{Command, Decision, Hazard, Trace};
 use foramen_controller::{Controller, PhaseKind};
 use foramen_geometry::{
-    ConvexZone, Ct, DeviceMarker, Flange, Line, NeedleTip, PatientRef, Point, Pose, RawPose, RobotBase, Tracker,
+    ConvexZone, Ct, Device, DeviceMarker, Flange, Line, NeedleTip, PatientRef, Point, Pose, RawPose, RobotBase, Tracker,
 };
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 use rand::rngs::StdRng;
@@ -70,6 +70,9 @@ pub struct ScenarioConfig {
     /// Run at most this many times faster than real time (`None`: as fast as possible). Only
     /// the pacing of the loop changes, never its inputs.
     pub pace: Option<f64>,
+    /// The calibration the controller is given (`None`: the true chain, [`true_chain`]). The
+    /// world's physics always uses the truth.
+    pub calibration: Option<Calibration>,
 }
 
 impl Default for ScenarioConfig {
@@ -87,6 +90,7 @@ impl Default for ScenarioConfig {
             faults: Vec::new(),
             max_time_ns: 600 * S,
             pace: None,
+            calibration: None,
         }
     }
 }
@@ -154,6 +158,7 @@ pub struct Scenario {
     cmd_until: u64,
     flange_from_tip: Pose<Flange, NeedleTip>,
     flange_from_marker: Pose<Flange, DeviceMarker>,
+    marker_from_device: Pose<DeviceMarker, Device>,
     rb_from_tracker: Pose<RobotBase, Tracker>,
     rb_from_sf: Pose<RobotBase, PatientRef>,
     sf_from_ct: Pose<PatientRef, Ct>,
@@ -186,6 +191,49 @@ pub trait StepSink: std::any::Any {
 
 pub use foramen_controller::event::Input;
 
+/// The simulated operating room's true chain of frames (paper Fig. 3a), which its physics uses.
+#[derive(Copy, Clone, Debug, PartialEq)]
+pub struct TrueChain {
+    /// `T^{Flange}_{Tip}`: the needle tip, 200 mm along the flange axis.
+    pub flange_from_tip: Pose<Flange, NeedleTip>,
+    /// `T^{Flange}_{DF}`: the device marker, 80 mm beside the flange axis.
+    pub flange_from_marker: Pose<Flange, DeviceMarker>,
+    /// `T^{Flange}_D`: the device model frame of `foramen_imaging::device::DeviceDesign` (the
+    /// needle leaves its guide tube at `z = 40` mm of `D` along `+z`), placed so that the tip
+    /// is 50 mm beyond the tube: `D`'s origin 110 mm along the flange axis.
+    pub flange_from_device: Pose<Flange, Device>,
+    /// `T^{RB}_{Tracker}`: the optical tracker in the robot base.
+    pub rb_from_tracker: Pose<RobotBase, Tracker>,
+}
+
+impl TrueChain {
+    /// The exact calibration of this chain (what the controller gets by default).
+    #[must_use]
+    pub fn calibration(&self) -> Calibration {
+        let marker_from_flange = self.flange_from_marker.inverse();
+        Calibration {
+            rb_from_tracker: self.rb_from_tracker.to_raw(),
+            flange_from_marker: self.flange_from_marker.to_raw(),
+            marker_from_device: (marker_from_flange * self.flange_from_device).to_raw(),
+            marker_from_tip: (marker_from_flange * self.flange_from_tip).to_raw(),
+        }
+    }
+}
+
+/// The simulated operating room's true chain (the same in every scenario).
+#[must_use]
+pub fn true_chain() -> TrueChain {
+    TrueChain {
+        flange_from_tip: Pose::from_parts(Vector3::new(0.0, 0.0, 200.0), UnitQuaternion::identity()),
+        flange_from_marker: Pose::from_parts(Vector3::new(80.0, 0.0, 60.0), UnitQuaternion::identity()),
+        flange_from_device: Pose::from_parts(Vector3::new(0.0, 0.0, 110.0), UnitQuaternion::identity()),
+        rb_from_tracker: Pose::from_parts(
+            Vector3::new(-400.0, 1600.0, 900.0),
+            rot(Vector3::z(), -1.9) * rot(Vector3::x(), 0.5),
+        ),
+    }
+}
+
 fn rot(axis: Vector3<f64>, angle: f64) -> UnitQuaternion<f64> {
     UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(axis), angle)
 }
@@ -208,16 +256,14 @@ impl Scenario {
         let true_kin = Kinematics::new(true_dh);
         let nominal_kin = Kinematics::new(nominal);
 
-        // The chain of frames (true values; the controller's calibration is taken as exact
-        // here: calibration error is the calibration issue's subject).
-        let flange_from_tip: Pose<Flange, NeedleTip> =
-            Pose::from_parts(Vector3::new(0.0, 0.0, 200.0), UnitQuaternion::identity());
-        let flange_from_marker: Pose<Flange, DeviceMarker> =
-            Pose::from_parts(Vector3::new(80.0, 0.0, 60.0), UnitQuaternion::identity());
-        let rb_from_tracker: Pose<RobotBase, Tracker> = Pose::from_parts(
-            Vector3::new(-400.0, 1600.0, 900.0),
-            rot(Vector3::z(), -1.9) * rot(Vector3::x(), 0.5),
-        );
+        // The true chain of frames; the controller gets it too unless `cfg.calibration`.
+        let TrueChain {
+            flange_from_tip,
+            flange_from_marker,
+            flange_from_device,
+            rb_from_tracker,
+        } = true_chain();
+        let marker_from_device = flange_from_marker.inverse() * flange_from_device;
         let rb_from_sf: Pose<RobotBase, PatientRef> =
             Pose::from_parts(Vector3::new(-720.0, 60.0, 120.0), rot(Vector3::z(), 0.3));
         // CT (LPS) of a prone patient: left → −x, posterior → +z, superior → +y of the base.
@@ -286,16 +332,7 @@ impl Scenario {
             let _ = configs.push(q);
         }
         config.acquisition.configs = configs;
-        config.calibration.rb_from_tracker = rb_from_tracker.to_raw();
-        config.calibration.flange_from_marker = flange_from_marker.to_raw();
-        let marker_from_tip = flange_from_marker.inverse() * flange_from_tip;
-        config.calibration.marker_from_tip = marker_from_tip.to_raw();
-        config.calibration.marker_from_device = (flange_from_marker.inverse()
-            * Pose::<Flange, foramen_geometry::Device>::from_parts(
-                Vector3::new(0.0, 0.0, 60.0),
-                UnitQuaternion::identity(),
-            ))
-        .to_raw();
+        config.calibration = cfg.calibration.clone().unwrap_or_else(|| true_chain().calibration());
         let q0 = config.acquisition.configs[0];
         let _ = rng.random::<u64>();
         Self {
@@ -309,6 +346,7 @@ impl Scenario {
             cmd_until: 0,
             flange_from_tip,
             flange_from_marker,
+            marker_from_device,
             rb_from_tracker,
             rb_from_sf,
             sf_from_ct,
@@ -425,13 +463,8 @@ impl Scenario {
             intervertebral_mm: 0.0,
             intervertebral_rad: 0.0,
         });
-        let marker_from_device = self
-            .controller
-            .config()
-            .calibration
-            .marker_from_device
-            .validate()
-            .expect("valid");
+        // The device's true pose (a registration sees the device, not the calibration).
+        let marker_from_device = self.marker_from_device;
         let mut device_in_sf = heapless::Vec::new();
         let configs = self.controller.config().acquisition.configs.clone();
         for q in &configs {
