@@ -155,10 +155,10 @@ struct SimulateArgs {
     /// Run at most this many times faster than real time (default: as fast as possible).
     #[arg(long)]
     pace: Option<f64>,
-    /// The controller's calibration: `truth` (the OR's true chain), `simulate` (the simulated
-    /// calibration against it, seeded from the scenario seed), `simulate-images` (the same with
-    /// BBs detected in simulated images, about a minute) or a calibration file (JSON).
-    #[arg(long, default_value = "truth")]
+    /// The controller's calibration: `simulate` (the simulated calibration against the OR's
+    /// true chain, seeded from the scenario seed), `simulate-images` (the same with BBs detected
+    /// in simulated images, about a minute), `truth` (the true chain) or a calibration file.
+    #[arg(long, default_value = "simulate")]
     calibration: calibrate_cmd::CalibrationSpec,
 }
 

@@ -29,11 +29,17 @@
 //!    blob, and matched there; without, a seeded RANSAC over correspondences
 //!    ([`DetectSettings::seed`]): 4 blobs (of the strongest `n_bb + 3`) and 4 distinct model
 //!    BBs, EPnP ([`pnp::epnp`]), the model projected and counted within
-//!    [`DetectSettings::hypothesis_gate_px`] of a blob (mutually nearest); it stops at the
-//!    first hypothesis with [`DetectSettings::accept_inliers`] inliers or after
-//!    [`DetectSettings::max_hypotheses`]. Then, three times: PnP with refinement
-//!    ([`pnp::solve_pnp`]) on the matches, and matches redone under the new pose within
-//!    [`DetectSettings::final_gate_px`]. Model BBs whose projections lie closer than 2.2 r to
+//!    [`DetectSettings::hypothesis_gate_px`] of a blob (mutually nearest). A sample is first
+//!    pre-tested without the EPnP: the affine camera through its four correspondences must be
+//!    close to a scaled orthographic one (`affine_plausible`; a mislabelled sample gives an
+//!    arbitrary one), which skips most wrong samples at a fraction of the cost. The
+//!    refinement below (three times: PnP with refinement, [`pnp::solve_pnp`], on the matches,
+//!    and matches redone under the new pose within [`DetectSettings::final_gate_px`]) is run
+//!    on the first hypothesis with [`DetectSettings::accept_inliers`] inliers, and the search
+//!    stops there only if the refined matches still number that many and fit their pose within
+//!    [`DetectSettings::verify_rms_px`] (clutter agreeing with a wrong pose by chance does not
+//!    survive it); otherwise it goes on, and after
+//!    [`DetectSettings::max_hypotheses`] the best unverified hypothesis is refined. Model BBs whose projections lie closer than 2.2 r to
 //!    each other are left out (their blobs merge), as are those outside the image.
 //!
 //! The result ([`Detection`]) holds the [`BbObservation`]s with model indices and per-BB
@@ -77,11 +83,13 @@ pub struct DetectSettings {
     pub final_gate_px: f64,
     /// Seed of the RANSAC's `StdRng`.
     pub seed: u64,
+    /// RANSAC: an accepted hypothesis's refined matches must fit their pose within this RMS.
+    pub verify_rms_px: f64,
 }
 
 impl Default for DetectSettings {
     /// 700 mm; 8 MADs; roundness 0.4; 30 blobs; gates 80 / 4 / 2 px; accept 6 inliers;
-    /// 300 000 hypotheses; seed 0.
+    /// 300 000 hypotheses; seed 0; verified within 1 px RMS.
     fn default() -> Self {
         Self {
             nominal_depth_mm: 700.0,
@@ -94,6 +102,7 @@ impl Default for DetectSettings {
             max_hypotheses: 300_000,
             final_gate_px: 2.0,
             seed: 0,
+            verify_rms_px: 1.0,
         }
     }
 }
@@ -661,7 +670,7 @@ pub fn detect_bbs(
     if !(s.nominal_depth_mm.is_finite() && s.nominal_depth_mm > 0.0) {
         return Err(DetectError::InvalidInput("nominal_depth_mm must be finite and > 0"));
     }
-    for v in [s.prior_gate_px, s.hypothesis_gate_px, s.final_gate_px] {
+    for v in [s.prior_gate_px, s.hypothesis_gate_px, s.final_gate_px, s.verify_rms_px] {
         if !(v.is_finite() && v > 0.0) {
             return Err(DetectError::InvalidInput("gates must be finite and > 0"));
         }
@@ -689,32 +698,16 @@ pub fn detect_bbs(
             .map(|b| camera.project(&pose.transform_point(b)))
             .collect()
     };
-    let count = |assign: &[Option<usize>]| assign.iter().filter(|a| a.is_some()).count();
-    let (mut assign, hypotheses) = match prior {
-        Some(p) => (match_with_prior(&project_all(p), &blobs, s.prior_gate_px, radius_px), 0),
+    let ((assign, pose), hypotheses) = match prior {
+        Some(p) => {
+            let assign = match_with_prior(&project_all(p), &blobs, s.prior_gate_px, radius_px);
+            (
+                refine_matches(camera, model_bbs, &blobs, assign, s.final_gate_px, &project_all)?,
+                0,
+            )
+        }
         None => ransac(camera, model_bbs, &blobs, s, &project_all)?,
     };
-    let mut pose = Pose::identity_between();
-    for _ in 0..3 {
-        let used: Vec<usize> = (0..model_bbs.len()).filter(|&k| assign[k].is_some()).collect();
-        let points: Vec<Point<Device>> = used.iter().map(|&k| model_bbs[k]).collect();
-        let pixels: Vec<[f64; 2]> = used
-            .iter()
-            .filter_map(|&k| assign[k].map(|j| blobs[j].centre_px))
-            .collect();
-        let r = pnp::solve_pnp(camera, &points, &pixels, &RefineSettings::default()).map_err(|source| {
-            DetectError::Pnp {
-                matched: used.len(),
-                source,
-            }
-        })?;
-        pose = r.pose;
-        let next = match_predictions(&project_all(&pose), &blobs, s.final_gate_px);
-        if count(&next) < 4 || next == assign {
-            break;
-        }
-        assign = next;
-    }
     // Leave out merged and outside BBs.
     let pred = project_all(&pose);
     let mut missing = Vec::new();
@@ -812,13 +805,77 @@ fn affine_plausible(points: &[Point<Device>], pixels: &[[f64; 2]]) -> bool {
 
 type Projector<'a> = dyn Fn(&Pose<Carm, Device>) -> Vec<Option<[f64; 2]>> + 'a;
 
+/// Matches (model BB → blob) and the pose from them.
+type Matches = (Vec<Option<usize>>, Pose<Carm, Device>);
+
+fn count(assign: &[Option<usize>]) -> usize {
+    assign.iter().filter(|a| a.is_some()).count()
+}
+
+/// Three times: PnP with refinement on the matches, then the matches redone under the new pose
+/// within `gate` (kept while at least 4 match and they change). Returns the matches and the
+/// pose from them.
+fn refine_matches(
+    camera: &CarmGeometry,
+    model_bbs: &[Point<Device>],
+    blobs: &[Candidate],
+    mut assign: Vec<Option<usize>>,
+    gate: f64,
+    project_all: &Projector<'_>,
+) -> Result<Matches, DetectError> {
+    let mut pose = Pose::identity_between();
+    for _ in 0..3 {
+        let used: Vec<usize> = (0..model_bbs.len()).filter(|&k| assign[k].is_some()).collect();
+        let points: Vec<Point<Device>> = used.iter().map(|&k| model_bbs[k]).collect();
+        let pixels: Vec<[f64; 2]> = used
+            .iter()
+            .filter_map(|&k| assign[k].map(|j| blobs[j].centre_px))
+            .collect();
+        let r = pnp::solve_pnp(camera, &points, &pixels, &RefineSettings::default()).map_err(|source| {
+            DetectError::Pnp {
+                matched: used.len(),
+                source,
+            }
+        })?;
+        pose = r.pose;
+        let next = match_predictions(&project_all(&pose), blobs, gate);
+        if count(&next) < 4 || next == assign {
+            break;
+        }
+        assign = next;
+    }
+    Ok((assign, pose))
+}
+
+/// RMS distance (pixels) of the matched blobs from their BBs' projections under `pose`.
+fn match_rms(
+    pose: &Pose<Carm, Device>,
+    assign: &[Option<usize>],
+    blobs: &[Candidate],
+    project_all: &Projector<'_>,
+) -> f64 {
+    let pred = project_all(pose);
+    let (mut ss, mut n) = (0.0, 0usize);
+    for (k, a) in assign.iter().enumerate() {
+        if let (Some(j), Some(p)) = (a, &pred[k]) {
+            ss += dist2(p, &blobs[*j].centre_px);
+            n += 1;
+        }
+    }
+    if n == 0 {
+        f64::INFINITY
+    } else {
+        libm::sqrt(ss / n as f64)
+    }
+}
+
 fn ransac(
     camera: &CarmGeometry,
     model_bbs: &[Point<Device>],
     blobs: &[Candidate],
     s: &DetectSettings,
     project_all: &Projector<'_>,
-) -> Result<(Vec<Option<usize>>, usize), DetectError> {
+) -> Result<(Matches, usize), DetectError> {
     let n = model_bbs.len();
     let pool = blobs.len().min(n + 3);
     let accept = s.accept_inliers.min(blobs.len()).max(4);
@@ -854,12 +911,22 @@ fn ransac(
             continue;
         }
         let assign = match_predictions(&project_all(&pose), blobs, s.hypothesis_gate_px);
-        let c = assign.iter().filter(|a| a.is_some()).count();
+        let c = count(&assign);
+        if c >= accept {
+            // Verified after refinement: a chance agreement of clutter with a wrong pose does
+            // not keep its inliers under the refined pose within the final gate.
+            match refine_matches(camera, model_bbs, blobs, assign, s.final_gate_px, project_all) {
+                Ok((refined, pose))
+                    if count(&refined) >= accept
+                        && match_rms(&pose, &refined, blobs, project_all) <= s.verify_rms_px =>
+                {
+                    return Ok(((refined, pose), tried));
+                }
+                _ => continue,
+            }
+        }
         if c > best.0 {
             best = (c, assign);
-            if c >= accept {
-                break;
-            }
         }
     }
     if best.0 < 4 {
@@ -869,7 +936,8 @@ fn ransac(
             hypotheses: tried,
         });
     }
-    Ok((best.1, tried))
+    let refined = refine_matches(camera, model_bbs, blobs, best.1, s.final_gate_px, project_all)?;
+    Ok((refined, tried))
 }
 
 #[cfg(test)]

@@ -522,20 +522,26 @@ impl StepSink for MemSink {
 
 /// Runs a simulated procedure for `seed` up to `max_time_ns` and returns its log.
 pub fn simulate(seed: u64, max_time_ns: u64) -> Vec<u8> {
-    let mut scenario = Scenario::new(ScenarioConfig {
+    simulate_with(ScenarioConfig {
         seed,
         max_time_ns,
         ..Default::default()
-    });
+    })
+    .0
+}
+
+/// Runs the simulated procedure `cfg` and returns its log and outcome.
+pub fn simulate_with(cfg: ScenarioConfig) -> (Vec<u8>, foramen_sim::RunOutcome) {
+    let mut scenario = Scenario::new(cfg);
     let writer = Rc::new(RefCell::new(Some(new_writer(scenario.controller.config()))));
     scenario.sink = Some(Box::new(MemSink {
         writer: Rc::clone(&writer),
         index: 0,
     }));
-    scenario.run();
+    let outcome = scenario.run();
     scenario.sink = None;
     let w = writer.borrow_mut().take().expect("writer still open");
-    finish(w).0
+    (finish(w).0, outcome)
 }
 
 // ---------------------------------------------------------------------------------------------
