@@ -123,8 +123,30 @@ enum FaultArg {
     BadRegistration,
 }
 
+#[derive(Copy, Clone, Debug, ValueEnum, PartialEq, Eq)]
+enum RegistrationArg {
+    /// The true poses (tests the controller and the closed loop in isolation).
+    Perfect,
+    /// The real registration pipeline on simulated X-rays of the example CT and the injector.
+    Pipeline,
+}
+
 #[derive(clap::Args, Debug)]
 struct SimulateArgs {
+    /// Where registration results come from.
+    #[arg(long, value_enum, default_value_t = RegistrationArg::Perfect)]
+    registration: RegistrationArg,
+    /// With `--registration pipeline`: the plan (made on the example CT).
+    #[arg(long, default_value = "plans/example-ct.plan.json")]
+    plan: PathBuf,
+    /// With `--registration pipeline`: the example CT's folder (default: `FORAMEN_CT_DIR` or
+    /// `.cache/diffdrr/example-ct`).
+    #[arg(long)]
+    ct_dir: Option<PathBuf>,
+    /// With `--registration pipeline`: the side views' orbital angle (deg; the paper's
+    /// simulation 20–25, its cadaver study 40–50).
+    #[arg(long, default_value_t = 22.5)]
+    side_view_deg: f64,
     /// Seed of every random number in the run (logged in the report).
     #[arg(long, default_value_t = 1)]
     seed: u64,
@@ -480,12 +502,45 @@ fn scenario_config(args: &SimulateArgs, seed: u64) -> ScenarioConfig {
 fn simulate(args: &SimulateArgs) -> ExitCode {
     let mut all_ok = true;
     let mut errors = Vec::new();
+    if args.registration == RegistrationArg::Pipeline && args.fault == Some(FaultArg::BadRegistration) {
+        eprintln!("error: --fault bad-registration replaces the registration; it needs --registration perfect");
+        return ExitCode::FAILURE;
+    }
+    let pipeline = if args.registration == RegistrationArg::Pipeline {
+        let dir = args
+            .ct_dir
+            .clone()
+            .unwrap_or_else(foramen_study::anatomy::default_ct_dir);
+        match foramen_sim::pipeline::load_assets(&dir, &args.plan) {
+            Ok((plan, assets)) => Some((plan, std::sync::Arc::new(assets))),
+            Err(e) => {
+                eprintln!("error: {e}");
+                return ExitCode::FAILURE;
+            }
+        }
+    } else {
+        None
+    };
     for k in 0..args.runs {
         let seed = args.seed + u64::from(k);
         let cfg = scenario_config(args, seed);
         tracing::info!(seed, "simulated procedure starting");
         let wall = Instant::now();
-        let mut scenario = Scenario::new(cfg.clone());
+        let mut scenario = match &pipeline {
+            None => Scenario::new(cfg.clone()),
+            Some((plan, assets)) => {
+                let mut or = foramen_sim::OrSettings::new(seed);
+                or.carm.side_view_deg = args.side_view_deg;
+                match Scenario::with_pipeline(cfg.clone(), plan.clone(), assets.clone(), or) {
+                    Ok(s) => s,
+                    Err(e) => {
+                        eprintln!("error: {e}");
+                        return ExitCode::FAILURE;
+                    }
+                }
+            }
+        };
+        let cfg = scenario.scenario_config().clone();
         let path = log_path(&args.log, args.runs, seed);
         if !args.no_log {
             let mut meta = LogMeta {
@@ -652,8 +707,35 @@ fn print_report(o: &RunOutcome, wall_s: f64) {
         })
         .count();
     outln!("limit/warn records: {limits}");
+    if let Some(r) = &o.registration {
+        print_registration(r);
+    }
     outln!("phase timeline:");
     for (t, from, to) in &o.transitions {
         outln!("  t={:8.3} s  {:?} -> {:?}", *t as f64 * 1e-9, from, to);
+    }
+}
+
+/// The pipeline's registration against the simulated truth (never fed back).
+fn print_registration(r: &foramen_sim::RegistrationReport) {
+    outln!(
+        "registration (request {}), errors against the simulated truth:",
+        r.request_id
+    );
+    if let Some(e) = &r.error {
+        outln!("  failed: {e}");
+    }
+    for e in r.vertebrae.iter().chain(&r.device).chain(&r.views) {
+        outln!("  {:<16} {:7.3} mm  {:6.3}°", e.name, e.mm, e.deg);
+    }
+    if let Some(res) = &r.result {
+        let m = &res.metrics;
+        outln!(
+            "  metrics: view cost {:.3?}, converged {}, spread {:.3} mm / {:.3}°",
+            m.view_cost.as_slice(),
+            m.converged,
+            m.spread_mm,
+            m.spread_rad.to_degrees()
+        );
     }
 }

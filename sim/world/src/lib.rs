@@ -7,11 +7,18 @@
 //! random number comes from a seeded [`rand::rngs::StdRng`]; the seed is part of
 //! [`ScenarioConfig`] and is reported with the result.
 //!
-//! The registration worker is not simulated here yet: [`RegistrationSource::Perfect`] answers a
-//! registration request with the true poses (documented as such); the intra-operative 2D/3D
-//! registration replaces it.
+//! Registration: [`RegistrationSource::Perfect`] answers a registration request with the true
+//! poses (documented as such, to test the controller in isolation);
+//! [`RegistrationSource::Pipeline`] ([`Scenario::with_pipeline`]) runs the real intra-operative
+//! 2D/3D registration ([`pipeline`]) on X-rays the simulated C-arm ([`carm`]) renders of the
+//! example CT and the injector model, from an input that holds no ground truth.
 #![forbid(unsafe_code)]
 
+pub mod carm;
+pub mod pipeline;
 pub mod world;
 
-pub use world::{Fault, Input, RegistrationSource, RunOutcome, Scenario, ScenarioConfig, StepSink, TargetOutcome};
+pub use world::{
+    Fault, Input, ObjectError, Observations, OperatingRoom, OrSettings, RegistrationReport, RegistrationSource,
+    RunOutcome, Scenario, ScenarioConfig, StepSink, TargetOutcome,
+};

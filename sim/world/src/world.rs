@@ -16,6 +16,10 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
 
+mod or;
+
+pub use or::{ObjectError, Observations, OperatingRoom, OrSettings, RegistrationReport};
+
 const MS: u64 = 1_000_000;
 const S: u64 = 1_000_000_000;
 
@@ -27,6 +31,9 @@ pub enum RegistrationSource {
     Perfect,
     /// A result that fails verification: the device pose disagrees with the tracker by 5 mm.
     Mislabelled,
+    /// The real registration pipeline on simulated X-rays ([`Scenario::with_pipeline`]): the
+    /// example CT, the injector model, a simulated C-arm ([`crate::carm`]).
+    Pipeline,
 }
 
 /// A fault injected into the simulated OR.
@@ -130,6 +137,9 @@ pub struct RunOutcome {
     pub end_time_ns: u64,
     /// When an injected tracker dropout began (ns).
     pub dropout_started_ns: Option<u64>,
+    /// With [`RegistrationSource::Pipeline`]: the last registration measured against the
+    /// truth (computed in the world, never fed back).
+    pub registration: Option<RegistrationReport>,
 }
 
 /// An input the loop will feed, with its arrival time.
@@ -172,6 +182,8 @@ pub struct Scenario {
     pub traces: Vec<Trace>,
     /// Receives every step as it happens (the procedure recorder, on the live path).
     pub sink: Option<Box<dyn StepSink>>,
+    /// The simulated OR of [`RegistrationSource::Pipeline`] (C-arm, anatomy, truth).
+    or: Option<Box<OperatingRoom>>,
 }
 
 /// Observer of every controller step: the procedure recorder implements it. `input` is called
@@ -323,6 +335,7 @@ impl Scenario {
             commands: Vec::new(),
             traces: Vec::new(),
             sink: None,
+            or: None,
         }
     }
 
@@ -347,9 +360,10 @@ impl Scenario {
     #[must_use]
     pub fn true_line(&self, t: usize) -> Line<PatientRef> {
         let l = &self.plan.targets[t].line;
+        let sf_from_ct = self.true_sf_from_ct_of(t);
         Line {
-            entry: self.sf_from_ct * l.entry,
-            target: self.sf_from_ct * l.target,
+            entry: sf_from_ct * l.entry,
+            target: sf_from_ct * l.target,
         }
     }
 
@@ -392,6 +406,7 @@ impl Scenario {
                 self.cmd_until = now;
             }
             Command::PositionCarm { view } => {
+                self.or_position(*view);
                 self.pending
                     .push((now + 2 * S, Pending::Operator(Operator::ConfirmView(*view))));
             }
@@ -403,11 +418,24 @@ impl Scenario {
                     view: *view,
                     kind: *kind,
                 };
+                if self.cfg.registration == RegistrationSource::Pipeline {
+                    self.or_acquire(self.image_id, *kind);
+                }
                 self.pending.push((now + 400 * MS, Pending::Image(img)));
             }
-            Command::RequestRegistration { request_id, .. } => {
-                let r = self.registration_result(*request_id);
-                self.pending.push((now + 3 * S, Pending::Registration(Box::new(r))));
+            Command::RequestRegistration {
+                request_id,
+                marker_in_sf,
+                ..
+            } => {
+                if self.cfg.registration == RegistrationSource::Pipeline {
+                    // No result (a failed registration, or no simulated OR) leaves the
+                    // controller's registration timeout to act.
+                    self.or_register(now, *request_id, marker_in_sf);
+                } else {
+                    let r = self.registration_result(*request_id);
+                    self.pending.push((now + 3 * S, Pending::Registration(Box::new(r))));
+                }
             }
             Command::DetachNeedle => {
                 self.pending.push((now + 300 * MS, Pending::Detached));
@@ -726,7 +754,9 @@ impl Scenario {
                 let line = self.true_line(usize::from(t));
                 let tip = self.true_tip_sf();
                 let axis = tip.rotation() * Vector3::z();
-                let zone = self.plan.targets[usize::from(t)].zone.transformed(&self.sf_from_ct);
+                let zone = self.plan.targets[usize::from(t)]
+                    .zone
+                    .transformed(&self.true_sf_from_ct_of(usize::from(t)));
                 outcome_targets.push(TargetOutcome {
                     target: t,
                     tip_error_mm: tip.origin().distance(&line.target),
@@ -771,6 +801,7 @@ impl Scenario {
             moved_while_stale,
             end_time_ns: now,
             dropout_started_ns: dropout_started,
+            registration: self.or.as_ref().and_then(|o| o.report.clone()),
         }
     }
 
