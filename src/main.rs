@@ -589,6 +589,17 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
         let outcome = scenario.run();
         let elapsed = wall.elapsed();
         print_report(&outcome, elapsed.as_secs_f64());
+        if let Some(or) = scenario.operating_room() {
+            outln!(
+                "registration wall time: {:.1} s ({})",
+                or.wall_s,
+                or.stage_seconds
+                    .iter()
+                    .map(|(n, t)| format!("{n} {t:.1} s"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+        }
         if let Some(sink) = scenario.sink.take() {
             all_ok &= finish_log(sink, &path);
         }

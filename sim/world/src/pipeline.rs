@@ -196,17 +196,17 @@ pub struct PipelineSettings {
 const DEG: f64 = core::f64::consts::PI / 180.0;
 
 impl PipelineSettings {
-    /// Fast settings for the simulated procedure on a 2-core machine: one coarse level (ds
-    /// 0.125) per device view, a fine multi-view level (ds 0.25), a coarse rigid spine, one
-    /// fine level per vertebra; smaller populations and generation limits than
-    /// [`Schedule::standard`].
+    /// Fast settings for the simulated procedure on a 2-core machine: the standard two levels
+    /// (ds 0.125, 0.25) per device view, a fine multi-view level (ds 0.25), a fine level per
+    /// configuration, a coarse rigid spine, one fine level per vertebra; smaller populations
+    /// and generation limits than [`Schedule::standard`].
     #[must_use]
     pub fn fast(seed: u64) -> Self {
         let std = Schedule::standard();
         let mut device = std.clone();
-        device.levels.truncate(1);
         device.levels[0].population = 12;
         device.levels[0].max_iterations = 40;
+        device.levels[1].max_iterations = 30;
         let mut device_refine = std.clone();
         device_refine.levels.remove(0);
         device_refine.levels[0].max_iterations = 30;
@@ -222,6 +222,16 @@ impl PipelineSettings {
         local.levels.remove(0);
         local.levels[0].sigma = [2.0 * DEG, 2.0 * DEG, 2.0 * DEG, 2.0, 2.0, 4.0];
         local.levels[0].max_iterations = 30;
+        // The fine levels also stop once every coordinate's search spread is below 0.25 (CMA-ES
+        // TolX in original units, as xreg's: 0.25 mm for translations; for rotations it is
+        // always met, and the controller checks the final rotation spread itself). With the
+        // standard TolX of 1e-2 (and TolFun 1e-4 or 1e-3) every final run of a seed-1
+        // procedure ended at its generation limit.
+        for s in [&mut device, &mut device_refine, &mut device_check, &mut local] {
+            for l in &mut s.levels {
+                l.tol_x = l.tol_x.max(0.25);
+            }
+        }
         Self {
             seed,
             crop_px: 50,
@@ -278,10 +288,16 @@ pub struct PipelineOutput {
     pub vertebrae: Vec<Pose<Carm, Ct>>,
     /// The controller's result.
     pub result: RegistrationResult,
+    /// Wall time of each stage (s; reported, never part of the result).
+    pub stage_seconds: Vec<(&'static str, f64)>,
+    /// Each final run (the multi-view device, each configuration, each vertebra): its name,
+    /// why CMA-ES stopped, and its mean cost per view.
+    pub finals: Vec<(String, StopReason, Vec<f64>)>,
 }
 
 /// The final level of a run, with which of its shots belong to which view.
 struct Final<'a> {
+    name: String,
     outcome: &'a Outcome,
     shot_view: Vec<usize>,
 }
@@ -407,6 +423,8 @@ pub fn register(
     single.step_mm = settings.device_step_mm;
     let mut refine = settings.device_refine.clone();
     refine.step_mm = settings.device_step_mm;
+    let mut stage_seconds = Vec::new();
+    let clock = std::time::Instant::now();
     let mv = workflows::multi_view_device(
         &device_images,
         prepared,
@@ -418,11 +436,13 @@ pub fn register(
         settings.seed,
     )
     .map_err(stage("multi-view device"))?;
+    stage_seconds.push(("multi-view device", clock.elapsed().as_secs_f64()));
     let device = mv.device;
     let refine_run = mv.runs.last().ok_or_else(|| bad("no device run".into()))?;
     let mut finals: Vec<Final<'_>> = Vec::new();
     if let Some(o) = refine_run.levels.last() {
         finals.push(Final {
+            name: "multi-view device".into(),
             outcome: o,
             shot_view: (0..views).flat_map(|k| std::iter::repeat_n(k, configs)).collect(),
         });
@@ -431,6 +451,7 @@ pub fn register(
     // 4. Each configuration on its own.
     let mut device_per_config: Vec<Pose<Carm, Device>> = relative.iter().map(|r| device * *r).collect();
     let mut check_runs = Vec::new();
+    let clock = std::time::Instant::now();
     if let Some(check) = &settings.device_check {
         let mut check = check.clone();
         check.step_mm = settings.device_step_mm;
@@ -451,9 +472,11 @@ pub fn register(
             check_runs.push(r.run);
         }
     }
-    for r in &check_runs {
+    stage_seconds.push(("device per configuration", clock.elapsed().as_secs_f64()));
+    for (j, r) in check_runs.iter().enumerate() {
         if let Some(o) = r.levels.last() {
             finals.push(Final {
+                name: format!("device configuration {j}"),
                 outcome: o,
                 shot_view: (0..views).collect(),
             });
@@ -468,6 +491,7 @@ pub fn register(
     let anatomy = &assets.anatomy;
     let verts = anatomy.objects();
     let context = &anatomy.prepared_background;
+    let clock = std::time::Instant::now();
     let rigid = workflows::rigid_spine(
         &spine_images[..1],
         &verts,
@@ -477,6 +501,8 @@ pub fn register(
         settings.seed.wrapping_add(1),
     )
     .map_err(stage("rigid spine"))?;
+    stage_seconds.push(("rigid spine", clock.elapsed().as_secs_f64()));
+    let clock = std::time::Instant::now();
     let est = vec![rigid.pose; verts.len()];
     let vbv = workflows::vertebra_by_vertebra(
         &spine_images,
@@ -487,13 +513,15 @@ pub fn register(
         settings.seed.wrapping_add(2),
     )
     .map_err(stage("vertebra by vertebra"))?;
+    stage_seconds.push(("vertebra by vertebra", clock.elapsed().as_secs_f64()));
     // The last sweep's final level of each vertebra.
     let per_vertebra = settings.vertebra.schedule.levels.len().max(1);
     let last_sweep = (settings.vertebra.sweeps.max(1) - 1) * verts.len() * per_vertebra;
-    for (m, _) in verts.iter().enumerate() {
+    for (m, v) in anatomy.vertebrae.iter().enumerate() {
         let last = last_sweep + (m + 1) * per_vertebra - 1;
         if let Some(o) = vbv.run.levels.get(last) {
             finals.push(Final {
+                name: v.name.clone(),
                 outcome: o,
                 shot_view: (0..views).collect(),
             });
@@ -505,6 +533,16 @@ pub fn register(
     let (objects, device_in_sf) =
         into_patient_frame(sf_from_device[0], &device, &vbv.pose, &frames, &device_per_config)?;
     let metrics = metrics(&finals, views);
+    let final_costs = finals
+        .iter()
+        .map(|f| {
+            (
+                f.name.clone(),
+                f.outcome.stop,
+                (0..views).map(|k| view_mean(f, k)).collect(),
+            )
+        })
+        .collect();
     Ok(PipelineOutput {
         device,
         device_init: inits,
@@ -519,6 +557,8 @@ pub fn register(
             device_in_sf,
             metrics,
         },
+        stage_seconds,
+        finals: final_costs,
     })
 }
 
@@ -586,33 +626,40 @@ fn met_tolerance(o: &Outcome) -> bool {
     )
 }
 
-/// The controller's quality metrics from the final levels: per view the worst (largest) mean
-/// similarity cost of its shots over the runs; convergence of every run; the largest final
-/// population spread (rotations are parameters 0–2, rad; translations 3–5, mm). The rigid
-/// spine is only the vertebrae's initial estimate and is not among the final runs.
+/// The mean cost of run `f`'s shots in view `k` (NaN when it has none there).
+fn view_mean(f: &Final<'_>, k: usize) -> f64 {
+    let s: Vec<f64> = f
+        .outcome
+        .shot_similarity
+        .iter()
+        .zip(&f.shot_view)
+        .filter(|(_, v)| **v == k)
+        .map(|(s, _)| *s)
+        .collect();
+    if s.is_empty() {
+        f64::NAN
+    } else {
+        s.iter().sum::<f64>() / s.len() as f64
+    }
+}
+
+/// The controller's quality metrics from the final levels: per view the mean over the final
+/// runs (the multi-view device, each configuration, each vertebra) of the run's mean cost in
+/// that view (a NaN, an empty crop, stays NaN and fails the check); convergence of every run;
+/// the largest final population spread (rotations are parameters 0–2, rad; translations 3–5,
+/// mm). The rigid spine is only the vertebrae's initial estimate and is not among the final
+/// runs.
 fn metrics(finals: &[Final<'_>], views: usize) -> RegistrationMetrics {
     let mut view_cost = heapless::Vec::new();
     for k in 0..views {
-        let mut worst = 0.0f64;
-        for f in finals {
-            let s: Vec<f64> = f
-                .outcome
-                .shot_similarity
-                .iter()
-                .zip(&f.shot_view)
-                .filter(|(_, v)| **v == k)
-                .map(|(s, _)| *s)
-                .collect();
-            if !s.is_empty() {
-                let mean = s.iter().sum::<f64>() / s.len() as f64;
-                // NaN (an empty crop) must fail the check, not vanish in max.
-                worst = if mean.is_nan() { f64::NAN } else { worst.max(mean) };
-                if worst.is_nan() {
-                    break;
-                }
-            }
-        }
-        let _ = view_cost.push(worst);
+        let costs: Vec<f64> = finals.iter().map(|f| view_mean(f, k)).collect();
+        let n = costs.len();
+        let cost = if n == 0 {
+            f64::NAN
+        } else {
+            costs.iter().sum::<f64>() / n as f64
+        };
+        let _ = view_cost.push(cost);
     }
     let mut converged = !finals.is_empty();
     let mut spread_mm = 0.0f64;

@@ -22,7 +22,7 @@ fn plan_path() -> PathBuf {
 
 /// The whole default procedure (6 targets) with the fast settings; prints the report.
 #[test]
-#[ignore = "loads the example CT and runs the whole registration (about a minute in release)"]
+#[ignore = "loads the example CT and runs the whole registration (111 s of CPU in release)"]
 fn pipeline_procedure_on_the_example_ct() {
     let t = std::time::Instant::now();
     let (plan, assets) = load_assets(&ct_dir(), &plan_path()).expect("example CT and plan");
@@ -79,10 +79,14 @@ fn pipeline_procedure_on_the_example_ct() {
         }
     }
     let r = o.registration.as_ref().expect("a registration ran");
+    for f in &s.operating_room().unwrap().finals {
+        eprintln!("{f:?}");
+    }
     eprintln!("{:#?}", r.vertebrae);
     eprintln!("{:#?}", r.device);
     eprintln!("{:#?}", r.views);
     eprintln!("{:#?}", r.init);
+    eprintln!("{:?}", s.operating_room().unwrap().stage_seconds);
     eprintln!("{:?}", r.result.as_ref().map(|r| &r.metrics));
     eprintln!("{:?}", r.error);
     eprintln!("{:?}", o.final_phase);
@@ -94,7 +98,15 @@ fn pipeline_procedure_on_the_example_ct() {
             .filter(|g| g.2 != foramen_controller::output::Decision::Limit)
             .collect::<Vec<_>>()
     );
-    assert_eq!(o.final_phase, PhaseKind::Done);
+    assert_eq!(o.final_phase, PhaseKind::Done, "{:?}", o.guard_events);
+    assert_eq!(o.targets.len(), 6);
+    assert!(r.error.is_none());
+    for e in r.vertebrae.iter().chain(&r.device).chain(&r.views) {
+        assert!(e.mm < 2.0 && e.deg < 1.5, "{e:?}");
+    }
+    for t in &o.targets {
+        assert!(t.in_zone && t.tip_error_mm < 2.0, "{t:?}");
+    }
 }
 
 mod no_leak {

@@ -55,7 +55,7 @@ pub struct OrSettings {
 
 impl OrSettings {
     /// The default simulated OR with the fast registration settings ([`PipelineSettings::fast`]),
-    /// seeded by `seed`: placement ±5 mm / ±2°, deformation ±5°, device 280 mm above the spine,
+    /// seeded by `seed`: placement ±5 mm / ±2°, deformation ±5°, device 220 mm above the spine,
     /// result after 15 s (the paper's registration-time target).
     #[must_use]
     pub fn new(seed: u64) -> Self {
@@ -64,7 +64,7 @@ impl OrSettings {
             placement_mm: 5.0,
             placement_deg: 2.0,
             deform_deg: 5.0,
-            device_height_mm: 280.0,
+            device_height_mm: 220.0,
             registration: PipelineSettings::fast(seed),
             latency_ns: 15 * S,
         }
@@ -130,6 +130,10 @@ pub struct OperatingRoom {
     pub report: Option<RegistrationReport>,
     /// Wall time of the last registration (s; not part of any outcome).
     pub wall_s: f64,
+    /// Wall time of each of its stages (s).
+    pub stage_seconds: Vec<(&'static str, f64)>,
+    /// Its final runs: name, stop reason, mean cost per view.
+    pub finals: Vec<(String, foramen_registration::cmaes::StopReason, Vec<f64>)>,
 }
 
 impl OperatingRoom {
@@ -288,6 +292,8 @@ impl Scenario {
             noise_seed: rng.random(),
             report: None,
             wall_s: 0.0,
+            stage_seconds: Vec::new(),
+            finals: Vec::new(),
         }));
         Ok(s)
     }
@@ -502,9 +508,13 @@ impl Scenario {
             register(&input, &or.assets, &or.settings.registration)
         });
         let wall_s = wall.elapsed().as_secs_f64();
+        let mut stages = Vec::new();
+        let mut finals = Vec::new();
         let report = match outcome {
             Ok(out) => {
                 let r = self.score(request_id, &out);
+                stages.clone_from(&out.stage_seconds);
+                finals.clone_from(&out.finals);
                 if let Some(or) = self.or.as_ref() {
                     self.pending.push((
                         now + or.settings.latency_ns,
@@ -526,6 +536,8 @@ impl Scenario {
         if let Some(or) = self.or.as_mut() {
             or.report = Some(report);
             or.wall_s = wall_s;
+            or.stage_seconds = stages;
+            or.finals = finals;
         }
     }
 
