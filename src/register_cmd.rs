@@ -5,19 +5,20 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
-use foramen_geometry::{Carm, CarmView, Ct, Device, Pose, RawPose};
+use foramen_geometry::{Carm, Device, Pose, RawPose};
 use foramen_imaging::device::{DeviceDesign, DeviceModel, RasterSettings};
 use foramen_imaging::drr::{DrrObject, DrrSettings, PreparedVolume, render};
 use foramen_imaging::image::Image;
 use foramen_imaging::xray_io::{PixelMeaning, read_xray};
-use foramen_registration::pipeline::{PreparedImage, RunResult, Schedule};
+use foramen_registration::intraop::{
+    self, IntraopDevice, IntraopImage, IntraopInit, IntraopProblem, IntraopQuality, IntraopSettings, IntraopSpine,
+    SpineInit, SpineObject, StageReport,
+};
+use foramen_registration::pipeline::Schedule;
 use foramen_registration::preprocess::{log_transform, smoothed_gradients};
-use foramen_registration::workflows::{self, AutoInitSettings, VertebraSettings};
+use foramen_registration::workflows::{AutoInitSettings, VertebraSettings};
 use foramen_study::anatomy::Anatomy;
 use serde::{Deserialize, Serialize};
-
-/// The pixel pitch (mm) that pyramid factors refer to: the CIOS Fusion detector's.
-pub const REFERENCE_PIXEL_MM: f64 = 0.194;
 
 /// Arguments of `foramen register`.
 #[derive(clap::Args, Debug)]
@@ -30,17 +31,49 @@ pub struct RegisterArgs {
     /// Write overlay pictures (registered outlines on each X-ray) into this folder.
     #[arg(long)]
     overlay: Option<PathBuf>,
+    /// Score the result against this ground truth (`truth.json` of `foramen study --export`):
+    /// the errors go into the result's `accuracy` and the report.
+    #[arg(long)]
+    truth: Option<PathBuf>,
+    /// Override the problem's `settings.preset` (`standard` or `fast`).
+    #[arg(long)]
+    preset: Option<String>,
+    /// Do not register: score this earlier result of the problem against `--truth`, print the
+    /// errors and write the result with its `accuracy` to `--out` (default: overwrite it).
+    #[arg(long, requires = "truth")]
+    rescore: Option<PathBuf>,
 }
 
-/// Which image of the problem.
-#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ImageKind {
-    /// The spine alone (taken before the device comes into view).
-    Spine,
-    /// The injection device in one robot configuration.
-    Device,
+/// The ground truth `foramen study --export` writes beside a problem.
+#[derive(Clone, Debug, Deserialize)]
+struct TruthFile {
+    /// `T_{C0←D0}`.
+    device: Option<[f64; 7]>,
+    /// `T_{Ck←C0}` per view.
+    #[serde(default)]
+    views: Vec<[f64; 7]>,
+    /// `T_{C0←CT,m}` per vertebra, in the problem's order.
+    #[serde(default)]
+    vertebrae: Vec<[f64; 7]>,
 }
+
+/// Errors against the ground truth (`--truth`): `δT = T_gt⁻¹ · T_est` of each object's
+/// reference frame (the device frame; each vertebra's centroid frame), as a translation length
+/// (mm) and a rotation angle (deg).
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct Accuracy {
+    /// The device `(mm, deg)`.
+    pub device: Option<(f64, f64)>,
+    /// Per side view `k ≥ 1`: how far the recovered `T_{Ck←C0}` moves the spine's true centre
+    /// from where the true view puts it (mm), and its rotation error (deg).
+    pub views: Vec<(f64, f64)>,
+    /// Per vertebra `(mm, deg)`.
+    pub vertebrae: Vec<(f64, f64)>,
+    /// Mean over the vertebrae `(mm, deg)`.
+    pub vertebrae_mean: Option<(f64, f64)>,
+}
+
+pub use foramen_registration::intraop::ImageKind;
 
 /// One image of a problem.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -134,18 +167,22 @@ pub struct SettingsSpec {
     /// Vertebra-by-vertebra settings (default: the standard fine level, one sweep).
     #[serde(default)]
     pub vertebra: Option<VertebraSettings>,
-    /// DRR step for the device (mm).
-    #[serde(default = "default_device_step")]
-    pub device_step_mm: f64,
+    /// DRR step for the device (mm; default 0.5). Given, or with `schedule` or `vertebra`
+    /// given, it sets the step of both device schedules.
+    #[serde(default)]
+    pub device_step_mm: Option<f64>,
+    /// The settings the overrides above start from: `standard` (the default,
+    /// `IntraopSettings::standard`) or `fast` (`IntraopSettings::fast`).
+    #[serde(default)]
+    pub preset: Option<String>,
 }
 
 fn default_crop() -> usize {
     50
 }
 
-fn default_device_step() -> f64 {
-    0.5
-}
+/// The device's DRR step (mm) when the problem overrides a schedule without giving one.
+const DEFAULT_DEVICE_STEP_MM: f64 = 0.5;
 
 /// A registration problem.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -171,17 +208,6 @@ pub struct ProblemSpec {
     pub settings: SettingsSpec,
 }
 
-/// One run's quality metrics.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct RunMetrics {
-    /// Which registration.
-    pub stage: String,
-    /// Per level: generations, evaluations, stop reason, per-shot similarity, population spread.
-    pub levels: Vec<foramen_registration::engine::Outcome>,
-    /// Wall time (s).
-    pub seconds: f64,
-}
-
 /// What `foramen register` writes.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct ResultFile {
@@ -189,6 +215,9 @@ pub struct ResultFile {
     pub version: u32,
     /// The seed used.
     pub seed: u64,
+    /// The settings preset used (`standard` or `fast`).
+    #[serde(default)]
+    pub preset: String,
     /// `T_{C0←D0}`.
     pub device: Option<[f64; 7]>,
     /// `T_{Ck←C0}` per view.
@@ -200,13 +229,87 @@ pub struct ResultFile {
     pub auto_init_start: Option<usize>,
     /// `T_{C0←CT,m}` per vertebra (vertebra-by-vertebra).
     pub vertebrae: Vec<(String, [f64; 7])>,
-    /// Per registration run.
-    pub runs: Vec<RunMetrics>,
+    /// Per registration stage: per-level metrics, quality metrics and wall time.
+    pub runs: Vec<StageReport>,
+    /// The quality metrics over the final stages (what the controller verifies).
+    #[serde(default)]
+    pub quality: IntraopQuality,
     /// Total wall time (s).
     pub seconds: f64,
     /// Peak resident memory of the process (bytes; `VmHWM`, Linux only).
     #[serde(default)]
     pub peak_resident_bytes: Option<u64>,
+    /// Errors against `--truth`.
+    #[serde(default)]
+    pub accuracy: Option<Accuracy>,
+}
+
+/// The estimates [`score`] reads.
+struct Estimates<'a> {
+    device: Option<Pose<Carm, Device>>,
+    views: &'a [Pose<foramen_geometry::CarmView, Carm>],
+    vertebrae: Vec<Pose<Carm, foramen_geometry::Ct>>,
+}
+
+fn score(truth: &Path, r: &Estimates<'_>, anatomy: Option<&Anatomy>) -> Result<Accuracy, String> {
+    use foramen_registration::se3::magnitude;
+    let text = std::fs::read_to_string(truth).map_err(|e| format!("{}: {e}", truth.display()))?;
+    let t: TruthFile = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", truth.display()))?;
+    let deg = |r: f64| r.to_degrees();
+    let mut acc = Accuracy::default();
+    if let (Some(gt), Some(est)) = (&t.device, &r.device) {
+        let gt: Pose<Carm, Device> = pose(gt, "truth device")?;
+        let (a, l) = magnitude(&(gt.inverse() * *est));
+        acc.device = Some((l, deg(a)));
+    }
+    let vert_truth: Vec<Pose<Carm, foramen_geometry::Ct>> = t
+        .vertebrae
+        .iter()
+        .enumerate()
+        .map(|(m, p)| pose(p, &format!("truth vertebrae[{m}]")))
+        .collect::<Result<_, _>>()?;
+    if let Some(a) = anatomy {
+        if !r.vertebrae.is_empty() && vert_truth.len() != r.vertebrae.len() {
+            return Err(format!(
+                "{}: {} vertebrae for {} registered",
+                truth.display(),
+                vert_truth.len(),
+                r.vertebrae.len()
+            ));
+        }
+        for ((v, g), e) in a.vertebrae.iter().zip(&vert_truth).zip(&r.vertebrae) {
+            let gf = *g * v.centroid_frame;
+            let ef = *e * v.centroid_frame;
+            let (ang, l) = magnitude(&(gf.inverse() * ef));
+            acc.vertebrae.push((l, deg(ang)));
+        }
+        if !acc.vertebrae.is_empty() {
+            let n = acc.vertebrae.len() as f64;
+            acc.vertebrae_mean = Some((
+                acc.vertebrae.iter().map(|e| e.0).sum::<f64>() / n,
+                acc.vertebrae.iter().map(|e| e.1).sum::<f64>() / n,
+            ));
+        }
+        // The spine's true centre in the reference camera.
+        if !vert_truth.is_empty() {
+            let c = a
+                .vertebrae
+                .iter()
+                .zip(&vert_truth)
+                .fold(foramen_geometry::nalgebra::Vector3::zeros(), |s, (v, g)| {
+                    s + g.transform_point(&v.centroid_frame.origin()).coords.coords
+                })
+                / vert_truth.len() as f64;
+            let at = foramen_geometry::Point::<Carm>::from(foramen_geometry::nalgebra::Point3::from(c));
+            for (k, (gt, est)) in t.views.iter().zip(r.views).enumerate().skip(1) {
+                let gt: Pose<foramen_geometry::CarmView, Carm> = pose(gt, &format!("truth views[{k}]"))?;
+                let d = gt.transform_point(&at).coords.coords - est.transform_point(&at).coords.coords;
+                let (ang, _) = magnitude(&Pose::<Carm, Carm>::from_isometry(*(gt.inverse() * *est).isometry()));
+                acc.views.push((d.norm(), deg(ang)));
+            }
+        }
+    }
+    Ok(acc)
 }
 
 fn pose<A: foramen_geometry::Frame, B: foramen_geometry::Frame>(
@@ -216,77 +319,6 @@ fn pose<A: foramen_geometry::Frame, B: foramen_geometry::Frame>(
     RawPose::<A, B>::new([a[0], a[1], a[2]], [a[3], a[4], a[5], a[6]])
         .validate()
         .map_err(|e| format!("{what}: {e}"))
-}
-
-fn metrics(stage: &str, run: &RunResult, seconds: f64) -> RunMetrics {
-    RunMetrics {
-        stage: stage.to_string(),
-        levels: run.levels.clone(),
-        seconds,
-    }
-}
-
-/// [`workflows::multi_view_device`] step by step (the same calls, seeds and order, so the
-/// same result bit for bit), timing each run on its own: the per-view joint registrations,
-/// then the multi-view refinement. Returns the result and each run's wall time (s).
-#[allow(clippy::too_many_arguments)]
-fn multi_view_device_timed(
-    images: &[Vec<PreparedImage>],
-    model: &PreparedVolume<Device>,
-    pivot: &foramen_geometry::Point<Device>,
-    initial: &[Pose<Carm, Device>],
-    relative: &[Pose<Device, Device>],
-    single: &Schedule,
-    refine: &Schedule,
-    seed: u64,
-) -> Result<(workflows::MultiViewDevice, Vec<f64>), foramen_registration::engine::RegistrationError> {
-    if images.is_empty() || initial.len() != images.len() {
-        return Err(foramen_registration::engine::RegistrationError::Empty);
-    }
-    let mut per_view = Vec::with_capacity(images.len());
-    let mut runs = Vec::new();
-    let mut seconds = Vec::new();
-    for (k, imgs) in images.iter().enumerate() {
-        let t = Instant::now();
-        let r = workflows::device(
-            imgs,
-            model,
-            pivot,
-            initial[k],
-            relative,
-            single,
-            seed.wrapping_add(100 * k as u64),
-        )?;
-        seconds.push(t.elapsed().as_secs_f64());
-        per_view.push(r.pose);
-        runs.push(r.run);
-    }
-    let t = Instant::now();
-    let views: Vec<Pose<CarmView, Carm>> = per_view
-        .iter()
-        .map(|p| workflows::view_from_ref(p, &per_view[0]))
-        .collect();
-    let mut all = Vec::new();
-    let mut rel = Vec::new();
-    for (k, imgs) in images.iter().enumerate() {
-        for (j, img) in imgs.iter().enumerate() {
-            let mut img = img.clone();
-            img.view_from_ref = views[k];
-            all.push(img);
-            rel.push(relative[j]);
-        }
-    }
-    let r = workflows::device(&all, model, pivot, per_view[0], &rel, refine, seed.wrapping_add(1000))?;
-    seconds.push(t.elapsed().as_secs_f64());
-    runs.push(r.run);
-    Ok((
-        workflows::MultiViewDevice {
-            device: r.pose,
-            views,
-            runs,
-        },
-        seconds,
-    ))
 }
 
 /// Runs `foramen register`.
@@ -332,52 +364,55 @@ fn load(path: &Path) -> Result<Loaded, String> {
     Ok(Loaded { spec, base, images })
 }
 
+/// The library's settings for a problem's `settings` section: the preset, then the problem's
+/// overrides (`schedule` for the device and the rigid spine, `vertebra` for the vertebrae and
+/// the multi-view device refinement, `device_step_mm` for both device schedules).
+fn intraop_settings(spec: &ProblemSpec) -> Result<IntraopSettings, String> {
+    let s = &spec.settings;
+    let mut out = match s.preset.as_deref().unwrap_or("standard") {
+        "standard" => IntraopSettings::standard(),
+        "fast" => IntraopSettings::fast(),
+        p => return Err(format!("settings.preset {p:?}: expected \"standard\" or \"fast\"")),
+    };
+    out.crop_px = s.crop_px;
+    if let Some(sc) = &s.schedule {
+        out.device = sc.clone();
+        out.rigid_spine = sc.clone();
+    }
+    if let Some(v) = &s.vertebra {
+        out.vertebra = v.clone();
+        out.device_refine = v.schedule.clone();
+    }
+    if s.schedule.is_some() || s.vertebra.is_some() || s.device_step_mm.is_some() {
+        let step = s.device_step_mm.unwrap_or(DEFAULT_DEVICE_STEP_MM);
+        out.device.step_mm = step;
+        out.device_refine.step_mm = step;
+    }
+    if let Some(a) = spec.init.automatic.as_ref().and_then(|a| a.search.clone()) {
+        out.auto_init = a;
+    }
+    Ok(out)
+}
+
 #[allow(clippy::too_many_lines)]
 fn register(args: &RegisterArgs) -> Result<(), String> {
     let t_all = Instant::now();
     let l = load(&args.problem)?;
     let spec = &l.spec;
-    let seed = spec.settings.seed;
-    let schedule = spec.settings.schedule.clone().unwrap_or_else(Schedule::standard);
-    let vertebra = spec.settings.vertebra.clone().unwrap_or_else(|| {
-        let mut s = Schedule::standard();
-        s.levels.remove(0);
-        VertebraSettings { schedule: s, sweeps: 1 }
-    });
-    let factors = schedule.factors();
-    let prep = |i: usize| -> Result<PreparedImage, String> {
-        let (img, g) = &l.images[i];
-        // Snap to the binning factor the pitch implies (0.194/0.776 = 0.25 up to rounding).
-        let scale = ((REFERENCE_PIXEL_MM / g.pixel_mm * 1e6).round() / 1e6).min(1.0);
-        PreparedImage::new(img, g, spec.settings.crop_px, &factors, scale, Pose::identity_between())
-            .map_err(|e| format!("image {} ({}): {e}", i, spec.images[i].file.display()))
-    };
-    let mut result = ResultFile {
-        version: 1,
-        seed,
-        device: None,
-        views: Vec::new(),
-        rigid_spine: None,
-        auto_init_start: None,
-        vertebrae: Vec::new(),
-        runs: Vec::new(),
-        seconds: 0.0,
-        peak_resident_bytes: None,
-    };
-
-    // Device: per view, its configurations in order.
-    let n_views = spec.images.iter().map(|i| i.view + 1).max().unwrap_or(0);
-    let mut device_images: Vec<Vec<(usize, PreparedImage)>> = vec![Vec::new(); n_views];
-    for (i, im) in spec.images.iter().enumerate() {
-        if im.kind == ImageKind::Device {
-            device_images[im.view].push((im.config, prep(i)?));
-        }
+    if let (Some(res), Some(truth)) = (&args.rescore, &args.truth) {
+        return rescore(&l, res, truth, args.out.as_deref());
     }
-    let mut views: Vec<Pose<CarmView, Carm>> = vec![Pose::identity_between()];
-    let mut model_keep: Option<DeviceModel> = None;
-    let mut device_pose: Option<Pose<Carm, Device>> = None;
-    if device_images.iter().any(|v| !v.is_empty()) {
-        let model = match &spec.device {
+    let spec_owned = args.preset.as_ref().map(|p| {
+        let mut s = spec.clone();
+        s.settings.preset = Some(p.clone());
+        s
+    });
+    let spec = spec_owned.as_ref().unwrap_or(spec);
+    let settings = intraop_settings(spec)?;
+
+    // The device model, when any image shows the device.
+    let model = if spec.images.iter().any(|i| i.kind == ImageKind::Device) {
+        Some(match &spec.device {
             Some(DeviceSpec {
                 nifti: Some(n),
                 sidecar: Some(s),
@@ -390,104 +425,27 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
                 .build(&RasterSettings::default())
                 .map_err(|e| format!("device model: {e}"))?,
             Some(_) => return Err("device: give both nifti and sidecar, or neither".into()),
-        };
-        let configs: Vec<Pose<Device, Device>> = spec
-            .configs
-            .iter()
-            .enumerate()
-            .map(|(j, c)| pose(c, &format!("configs[{j}]")))
-            .collect::<Result<_, _>>()?;
-        let used: Vec<&Vec<(usize, PreparedImage)>> = device_images.iter().filter(|v| !v.is_empty()).collect();
-        if used.len() != device_images.len() {
-            return Err("device images: every view from 0 to the last must have some".into());
-        }
-        if spec.init.device.len() != device_images.len() {
-            return Err(format!(
-                "init.device has {} poses for {} views with device images",
-                spec.init.device.len(),
-                device_images.len()
-            ));
-        }
-        let inits: Vec<Pose<Carm, Device>> = spec
-            .init
-            .device
-            .iter()
-            .enumerate()
-            .map(|(k, p)| pose(p, &format!("init.device[{k}]")))
-            .collect::<Result<_, _>>()?;
-        let mut sched = schedule.clone();
-        sched.step_mm = spec.settings.device_step_mm;
-        let mut refine = vertebra.schedule.clone();
-        refine.step_mm = spec.settings.device_step_mm;
-        // Each view's images in configuration order, with their relative poses.
-        let mut per_view = Vec::new();
-        let mut rel = Vec::new();
-        for v in &device_images {
-            let mut v: Vec<&(usize, PreparedImage)> = v.iter().collect();
-            v.sort_by_key(|(c, _)| *c);
-            if rel.is_empty() {
-                for (c, _) in &v {
-                    rel.push(
-                        *configs
-                            .get(*c)
-                            .ok_or_else(|| format!("configuration {c} has no entry in configs"))?,
-                    );
-                }
-            }
-            per_view.push(v.into_iter().map(|(_, p)| p.clone()).collect::<Vec<_>>());
-        }
-        let prepared = PreparedVolume::new(&model.volume);
-        let t = Instant::now();
-        if per_view.len() == 1 {
-            let r = workflows::device(
-                &per_view[0],
-                &prepared,
-                &model.rotation_centre,
-                inits[0],
-                &rel,
-                &sched,
-                seed,
-            )
-            .map_err(|e| format!("device registration: {e}"))?;
-            result
-                .runs
-                .push(metrics("joint_device", &r.run, t.elapsed().as_secs_f64()));
-            device_pose = Some(r.pose);
-        } else {
-            let (r, seconds) = multi_view_device_timed(
-                &per_view,
-                &prepared,
-                &model.rotation_centre,
-                &inits,
-                &rel,
-                &sched,
-                &refine,
-                seed,
-            )
-            .map_err(|e| format!("multi-view device registration: {e}"))?;
-            for (k, (run, secs)) in r.runs.iter().zip(&seconds).enumerate() {
-                let name = if k + 1 == r.runs.len() {
-                    "multi_view_device".to_string()
-                } else {
-                    format!("joint_device_view{k}")
-                };
-                result.runs.push(metrics(&name, run, *secs));
-            }
-            views = r.views;
-            device_pose = Some(r.device);
-        }
-        model_keep = Some(model);
-    }
-    result.device = device_pose.as_ref().map(Pose::to_array);
-    result.views = views.iter().map(Pose::to_array).collect();
+        })
+    } else {
+        None
+    };
+    let prepared_model = model.as_ref().map(|m| PreparedVolume::new(&m.volume));
+    let configs: Vec<Pose<Device, Device>> = spec
+        .configs
+        .iter()
+        .enumerate()
+        .map(|(j, c)| pose(c, &format!("configs[{j}]")))
+        .collect::<Result<_, _>>()?;
+    let device_init: Vec<Pose<Carm, Device>> = spec
+        .init
+        .device
+        .iter()
+        .enumerate()
+        .map(|(k, p)| pose(p, &format!("init.device[{k}]")))
+        .collect::<Result<_, _>>()?;
 
-    // Spine.
-    let spine_idx: Vec<usize> = (0..spec.images.len())
-        .filter(|&i| spec.images[i].kind == ImageKind::Spine)
-        .collect();
-    let mut anatomy_keep = None;
-    let mut vert_poses = Vec::new();
-    if !spine_idx.is_empty() {
+    // The spine, when any image shows it.
+    let anatomy = if spec.images.iter().any(|i| i.kind == ImageKind::Spine) {
         let ct = spec.ct.as_ref().ok_or("spine images need a ct section")?;
         let names: Vec<&str> = ct.vertebrae.iter().map(String::as_str).collect();
         let dir = l.base.join(&ct.dir);
@@ -495,132 +453,124 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
             .volume
             .as_ref()
             .map_or_else(|| dir.join("cxr.nii.gz"), |v| l.base.join(v));
-        let anatomy = Anatomy::load_with_ct(&dir, &volume, &names).map_err(|e| e.to_string())?;
-        let init: Option<Pose<Carm, Ct>> = spec.init.spine.as_ref().map(|p| pose(p, "init.spine")).transpose()?;
-        if init.is_none() && spec.init.automatic.is_none() {
-            return Err("spine images need init.spine or init.automatic".into());
-        }
-        let mut by_view: Vec<PreparedImage> = Vec::new();
-        for &i in &spine_idx {
-            let k = spec.images[i].view;
-            let mut p = prep(i)?;
-            p.view_from_ref = *views.get(k).ok_or_else(|| {
-                format!(
-                    "spine image {i} is in view {k}, but only {} views are known (device images recover them)",
-                    views.len()
-                )
-            })?;
-            if k == 0 {
-                by_view.insert(0, p);
-            } else {
-                by_view.push(p);
-            }
-        }
-        let verts = anatomy.objects();
-        let t = Instant::now();
-        let context = &anatomy.prepared_background;
-        let rigid = match (init, &spec.init.automatic) {
-            (Some(init), _) => workflows::rigid_spine(
-                &by_view[..1],
-                &verts,
-                Some(context),
-                init,
-                &schedule,
-                seed.wrapping_add(1),
-            )
-            .map_err(|e| format!("rigid spine registration: {e}"))?,
-            (None, Some(a)) => {
-                if !(a.source_to_iso_mm.is_finite() && a.source_to_iso_mm > 0.0) {
-                    return Err(format!(
-                        "init.automatic.source_to_iso_mm = {}: must be a positive distance",
-                        a.source_to_iso_mm
-                    ));
-                }
-                let n = anatomy.vertebrae.len().max(1) as f64;
-                let c = anatomy
-                    .vertebrae
-                    .iter()
-                    .fold(foramen_geometry::nalgebra::Vector3::zeros(), |s, v| {
-                        s + v.centroid_frame.translation()
-                    })
-                    / n;
-                let ap = foramen_study::trial::ap_rotation();
-                let nominal: Pose<Carm, Ct> = Pose::from_parts(
-                    foramen_geometry::nalgebra::Vector3::new(0.0, 0.0, a.source_to_iso_mm) - ap * c,
-                    ap,
-                );
-                let search = a.search.clone().unwrap_or_default();
-                let r = workflows::automatic_rigid_spine(
-                    &by_view[..1],
-                    &verts,
-                    Some(context),
-                    nominal,
-                    &search,
-                    &schedule,
-                    seed.wrapping_add(1),
-                )
-                .map_err(|e| format!("automatic spine initialisation: {e}"))?;
-                tracing::info!(start = r.start, costs = ?r.start_costs, "automatic initialisation");
-                result.auto_init_start = Some(r.start);
-                r.registered
-            }
-            (None, None) => return Err("spine images need init.spine or init.automatic".into()),
-        };
-        result
-            .runs
-            .push(metrics("rigid_spine", &rigid.run, t.elapsed().as_secs_f64()));
-        result.rigid_spine = Some(rigid.pose.to_array());
-        let t = Instant::now();
-        let est = vec![rigid.pose; verts.len()];
-        let vbv = workflows::vertebra_by_vertebra(
-            &by_view,
-            &verts,
-            Some((context, rigid.pose)),
-            &est,
-            &vertebra,
-            seed.wrapping_add(2),
-        )
-        .map_err(|e| format!("vertebra-by-vertebra registration: {e}"))?;
-        result
-            .runs
-            .push(metrics("vertebra_by_vertebra", &vbv.run, t.elapsed().as_secs_f64()));
-        result.vertebrae = anatomy
-            .vertebrae
+        Some(Anatomy::load_with_ct(&dir, &volume, &names).map_err(|e| e.to_string())?)
+    } else {
+        None
+    };
+    let spine_init = match (&spec.init.spine, &spec.init.automatic) {
+        (Some(p), _) => Some(SpineInit::Manual(pose(p, "init.spine")?)),
+        (None, Some(a)) => Some(SpineInit::Automatic {
+            source_to_iso_mm: a.source_to_iso_mm,
+        }),
+        (None, None) => None,
+    };
+    let problem = IntraopProblem {
+        images: spec
+            .images
             .iter()
-            .zip(&vbv.pose)
-            .map(|(v, p)| (v.name.clone(), p.to_array()))
-            .collect();
-        vert_poses = vbv.pose;
-        anatomy_keep = Some(anatomy);
-    }
-    result.seconds = t_all.elapsed().as_secs_f64();
-    result.peak_resident_bytes = crate::peak_memory::peak_resident_bytes();
+            .zip(&l.images)
+            .map(|(s, (img, g))| IntraopImage {
+                image: img,
+                geometry: *g,
+                kind: s.kind,
+                view: s.view,
+                config: s.config,
+            })
+            .collect(),
+        device: model.as_ref().zip(prepared_model.as_ref()).map(|(m, p)| IntraopDevice {
+            volume: p,
+            rotation_centre: m.rotation_centre,
+        }),
+        configs,
+        spine: anatomy.as_ref().map(|a| IntraopSpine {
+            vertebrae: a
+                .vertebrae
+                .iter()
+                .zip(a.objects())
+                .map(|(v, object)| SpineObject {
+                    name: v.name.clone(),
+                    object,
+                })
+                .collect(),
+            context: Some(&a.prepared_background),
+        }),
+        init: IntraopInit {
+            device: device_init,
+            spine: spine_init,
+        },
+        seed: spec.settings.seed,
+    };
+    let r = intraop::register(&problem, &settings, &mut |s| {
+        tracing::info!(stage = %s.stage, seconds = s.seconds, evaluations = s.evaluations, "stage done");
+    })
+    .map_err(|e| {
+        // Name the file of an image the library refers to by index.
+        let msg = e.to_string();
+        match msg.strip_prefix("image ").and_then(|m| m.split_once(':')) {
+            Some((i, rest)) if i.parse::<usize>().is_ok_and(|i| i < spec.images.len()) => {
+                let i: usize = i.parse().unwrap_or(0);
+                format!("image {i} ({}):{rest}", spec.images[i].file.display())
+            }
+            _ => msg,
+        }
+    })?;
+    let result = ResultFile {
+        version: 1,
+        seed: spec.settings.seed,
+        preset: spec.settings.preset.clone().unwrap_or_else(|| "standard".into()),
+        device: r.device.as_ref().map(Pose::to_array),
+        views: r.views.iter().map(Pose::to_array).collect(),
+        rigid_spine: r.rigid_spine.as_ref().map(Pose::to_array),
+        auto_init_start: r.auto_init.as_ref().map(|a| a.0),
+        vertebrae: r.vertebrae.iter().map(|(n, p)| (n.clone(), p.to_array())).collect(),
+        runs: r.stages.clone(),
+        quality: r.quality.clone(),
+        seconds: t_all.elapsed().as_secs_f64(),
+        peak_resident_bytes: crate::peak_memory::peak_resident_bytes(),
+        accuracy: args
+            .truth
+            .as_ref()
+            .map(|t| {
+                let est = Estimates {
+                    device: r.device,
+                    views: &r.views,
+                    vertebrae: r.vertebrae.iter().map(|v| v.1).collect(),
+                };
+                score(t, &est, anatomy.as_ref())
+            })
+            .transpose()?,
+    };
     let out = args.out.clone().unwrap_or_else(|| l.base.join("result.json"));
     let text = serde_json::to_string_pretty(&result).map_err(|e| e.to_string())?;
     std::fs::write(&out, text).map_err(|e| format!("{}: {e}", out.display()))?;
     println!(
-        "registration: {:.1} s in total ({:.1} s in the registration runs below), peak resident memory {}; result written to {}",
+        "registration ({} settings): {:.1} s in total ({:.1} s in the registration stages below), peak resident memory {}; result written to {}",
+        result.preset,
         result.seconds,
         result.runs.iter().map(|r| r.seconds).sum::<f64>(),
         crate::peak_memory::describe_peak(),
         out.display()
     );
-    for r in &result.runs {
-        let last = r.levels.last();
+    for s in &result.runs {
+        let last = s.levels.last();
         println!(
-            "  {:24} {:6.1} s  final similarity {}",
-            r.stage,
-            r.seconds,
+            "  {:24} {:6.1} s  {:6} evaluations  final similarity {}",
+            s.stage,
+            s.seconds,
+            s.evaluations,
             last.map_or("—".to_string(), |o| format!("{:.4?}", o.shot_similarity))
         );
+    }
+    if let Some(a) = &result.accuracy {
+        print_accuracy(a);
     }
     if let Some(dir) = &args.overlay {
         std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
         for (i, im) in spec.images.iter().enumerate() {
             let (img, g) = &l.images[i];
-            let view = views.get(im.view).copied().unwrap_or_else(Pose::identity_between);
+            let view = r.views.get(im.view).copied().unwrap_or_else(Pose::identity_between);
             let mut objs: Vec<(DrrObject<'_>, [u8; 3])> = Vec::new();
-            if let (ImageKind::Device, Some(m), Some(d)) = (&im.kind, &model_keep, &device_pose) {
+            if let (ImageKind::Device, Some(m), Some(d)) = (&im.kind, &model, &r.device) {
                 let c = spec
                     .configs
                     .get(im.config)
@@ -629,8 +579,8 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
                     .unwrap_or_else(Pose::identity);
                 objs.push((DrrObject::new(&m.volume, *d * c).in_view(&view), [255, 60, 40]));
             }
-            if let (ImageKind::Spine, Some(a)) = (&im.kind, &anatomy_keep) {
-                for (v, p) in a.vertebrae.iter().zip(&vert_poses) {
+            if let (ImageKind::Spine, Some(a)) = (&im.kind, &anatomy) {
+                for (v, (_, p)) in a.vertebrae.iter().zip(&r.vertebrae) {
                     objs.push((DrrObject::new(&v.volume, *p).in_view(&view), [60, 230, 60]));
                 }
             }
@@ -640,6 +590,66 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
         }
     }
     Ok(())
+}
+
+fn print_accuracy(a: &Accuracy) {
+    let f = |e: &(f64, f64)| format!("{:.3} mm {:.3}°", e.0, e.1);
+    if let Some(d) = &a.device {
+        println!("  error: device {}", f(d));
+    }
+    for (k, v) in a.views.iter().enumerate() {
+        println!("  error: view {} at the spine centre {}", k + 1, f(v));
+    }
+    if let Some(m) = &a.vertebrae_mean {
+        let worst = a
+            .vertebrae
+            .iter()
+            .fold((0.0f64, 0.0f64), |w, e| (w.0.max(e.0), w.1.max(e.1)));
+        println!("  error: vertebrae mean {}, worst {}", f(m), f(&worst));
+    }
+}
+
+/// `--rescore`: scores an earlier result of the problem against the truth.
+fn rescore(l: &Loaded, result: &Path, truth: &Path, out: Option<&Path>) -> Result<(), String> {
+    let text = std::fs::read_to_string(result).map_err(|e| format!("{}: {e}", result.display()))?;
+    let mut res: ResultFile = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", result.display()))?;
+    let anatomy = match &l.spec.ct {
+        Some(ct) if !res.vertebrae.is_empty() => {
+            let names: Vec<&str> = ct.vertebrae.iter().map(String::as_str).collect();
+            let dir = l.base.join(&ct.dir);
+            let volume = ct
+                .volume
+                .as_ref()
+                .map_or_else(|| dir.join("cxr.nii.gz"), |v| l.base.join(v));
+            Some(Anatomy::load_with_ct(&dir, &volume, &names).map_err(|e| e.to_string())?)
+        }
+        _ => None,
+    };
+    let views = res
+        .views
+        .iter()
+        .enumerate()
+        .map(|(k, v)| pose(v, &format!("{}: views[{k}]", result.display())))
+        .collect::<Result<Vec<_>, _>>()?;
+    let est = Estimates {
+        device: res
+            .device
+            .as_ref()
+            .map(|d| pose(d, &format!("{}: device", result.display())))
+            .transpose()?,
+        views: &views,
+        vertebrae: res
+            .vertebrae
+            .iter()
+            .map(|(n, p)| pose(p, &format!("{}: vertebra {n}", result.display())))
+            .collect::<Result<_, _>>()?,
+    };
+    let acc = score(truth, &est, anatomy.as_ref())?;
+    print_accuracy(&acc);
+    res.accuracy = Some(acc);
+    let out = out.unwrap_or(result);
+    let text = serde_json::to_string_pretty(&res).map_err(|e| e.to_string())?;
+    std::fs::write(out, text).map_err(|e| format!("{}: {e}", out.display()))
 }
 
 /// Writes the X-ray (contrast-stretched, bright = attenuating) with each object's outline (the
@@ -694,108 +704,4 @@ fn write_overlay(
     wr.write_image_data(&rgb)
         .map_err(|e| format!("{}: {e}", path.display()))?;
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use foramen_geometry::Voxel;
-    use foramen_geometry::nalgebra::{UnitQuaternion, Vector3};
-    use foramen_imaging::volume::Volume;
-
-    /// A small asymmetric device phantom, 1 mm voxels, centred on its frame.
-    fn phantom() -> Volume<Device> {
-        let n = 16;
-        let data = (0..n * n * n)
-            .map(|p| {
-                let (i, j, k) = (p % n, (p / n) % n, p / (n * n));
-                let rod = (i as f64 - 5.0).powi(2) + (j as f64 - 9.0).powi(2) < 5.0;
-                let ball = (i as f64 - 11.0).powi(2) + (j as f64 - 5.0).powi(2) + (k as f64 - 8.0).powi(2) < 7.0;
-                0.01 + if rod { 0.05 } else { 0.0 } + if ball { 0.08 } else { 0.0 }
-            })
-            .collect();
-        let c = -(n as f64 - 1.0) / 2.0;
-        Volume::new(
-            [n; 3],
-            [1.0; 3],
-            Pose::<Device, Voxel>::from_parts(Vector3::new(c, c, c), UnitQuaternion::identity()),
-            data,
-        )
-        .unwrap()
-    }
-
-    #[test]
-    fn the_timed_multi_view_device_is_the_workflow_bit_for_bit() {
-        let model = phantom();
-        let prepared = PreparedVolume::new(&model);
-        let pivot = foramen_geometry::Point::<Device>::origin();
-        // 1536 CIOS pixels binned 8× = the 0.125 level's scale.
-        let g = foramen_imaging::CarmGeometry::centred(192, 192, 0.194 * 8.0, 1020.0);
-        let iso = Vector3::new(0.0, 0.0, 700.0);
-        let views: Vec<Pose<CarmView, Carm>> = [0.0f64, 0.35]
-            .iter()
-            .map(|a| {
-                let r = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), *a);
-                Pose::<Carm, CarmView>::from_parts(iso - r * iso, r).inverse()
-            })
-            .collect();
-        let truth: Pose<Carm, Device> = Pose::from_parts(
-            Vector3::new(-3.0, 4.0, 690.0),
-            UnitQuaternion::from_euler_angles(0.4, 0.2, -0.3),
-        );
-        let configs: Vec<Pose<Device, Device>> = vec![
-            Pose::identity(),
-            Pose::from_parts(
-                Vector3::new(6.0, -3.0, 2.0),
-                UnitQuaternion::from_euler_angles(0.1, 0.1, -0.1),
-            ),
-        ];
-        let mut single = Schedule::standard();
-        single.levels.truncate(1);
-        single.levels[0].population = 6;
-        single.levels[0].max_iterations = 3;
-        let refine = single.clone();
-        let images: Vec<Vec<PreparedImage>> = views
-            .iter()
-            .map(|v| {
-                configs
-                    .iter()
-                    .map(|c| {
-                        let fixed = render(
-                            &g,
-                            &[DrrObject::new(&model, truth * *c).in_view(v)],
-                            &DrrSettings::default(),
-                        );
-                        PreparedImage::new(&fixed, &g, 8, &single.factors(), 0.125, Pose::identity_between()).unwrap()
-                    })
-                    .collect()
-            })
-            .collect();
-        let init: Vec<Pose<Carm, Device>> = views
-            .iter()
-            .map(|v| {
-                let t: Pose<CarmView, Device> = *v * truth;
-                let t: Pose<Carm, Device> = Pose::from_isometry(*t.isometry());
-                Pose::<Carm, Carm>::from_parts(Vector3::new(2.0, -1.0, 3.0), UnitQuaternion::identity()) * t
-            })
-            .collect();
-        let want =
-            workflows::multi_view_device(&images, &prepared, &pivot, &init, &configs, &single, &refine, 9).unwrap();
-        let (got, seconds) =
-            multi_view_device_timed(&images, &prepared, &pivot, &init, &configs, &single, &refine, 9).unwrap();
-        assert_eq!(got.device.to_array(), want.device.to_array());
-        let arrays = |v: &[Pose<CarmView, Carm>]| v.iter().map(Pose::to_array).collect::<Vec<_>>();
-        assert_eq!(arrays(&got.views), arrays(&want.views));
-        assert_eq!(got.runs.len(), 3);
-        for (a, b) in got.runs.iter().zip(&want.runs) {
-            assert_eq!(a.levels, b.levels);
-            assert!(a.levels[0].evaluations > 0);
-        }
-        assert_eq!(seconds.len(), got.runs.len());
-        assert!(seconds.iter().all(|s| s.is_finite() && *s >= 0.0), "{seconds:?}");
-        // Inconsistent inputs are the workflow's error, not a panic.
-        assert!(
-            multi_view_device_timed(&images, &prepared, &pivot, &init[..1], &configs, &single, &refine, 9).is_err()
-        );
-    }
 }

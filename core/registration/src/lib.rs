@@ -8,6 +8,7 @@
 
 pub mod cmaes;
 pub mod engine;
+pub mod intraop;
 pub mod neldermead;
 pub mod pipeline;
 pub mod pnp;

@@ -1,0 +1,995 @@
+//! The whole intra-operative registration as one call: the device per view (joint over its
+//! robot configurations, eq. 1) → the multi-view device recovering the C-arm views (eq. 2) →
+//! the rigid spine (from a manual start or the automatic initialisation, eq. 3) → vertebra by
+//! vertebra (eq. 4), with per-stage quality metrics and wall times.
+//!
+//! `foramen register` is a JSON front end over [`register`]; the simulated procedure calls it
+//! directly. Frames: every pose is in the **reference view** (view 0) unless said otherwise;
+//! `Carm` is the reference view's source frame, `CarmView` view `k`'s (docs/registration.md).
+
+use std::time::Instant;
+
+use foramen_geometry::{Carm, CarmView, Ct, Device, Point, Pose};
+use foramen_imaging::camera::CarmGeometry;
+use foramen_imaging::drr::PreparedVolume;
+use foramen_imaging::image::Image;
+use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::cmaes::StopReason;
+use crate::engine::{Outcome, RegistrationError};
+use crate::pipeline::{PreparedImage, Schedule};
+use crate::workflows::{self, AutoInitSettings, VertebraObject, VertebraSettings};
+
+/// The pixel pitch (mm) that pyramid factors refer to: the CIOS Fusion detector's.
+pub const REFERENCE_PIXEL_MM: f64 = 0.194;
+
+/// What an image shows.
+#[derive(Copy, Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ImageKind {
+    /// The spine alone (taken before the device comes into view).
+    Spine,
+    /// The injection device in one robot configuration.
+    Device,
+}
+
+/// One fixed X-ray of the problem.
+#[derive(Copy, Clone, Debug)]
+pub struct IntraopImage<'a> {
+    /// The *line-integral* image (`−ln(I/I0)`; log-transform intensity images first).
+    pub image: &'a Image,
+    /// Its camera: pixel pitch, SDD, principal point, in view `view`'s source frame.
+    pub geometry: CarmGeometry,
+    /// What it shows.
+    pub kind: ImageKind,
+    /// The C-arm view it was taken from (0 = the reference view).
+    pub view: usize,
+    /// The robot configuration (index into [`IntraopProblem::configs`]; device images only).
+    pub config: usize,
+}
+
+/// The device model.
+#[derive(Copy, Clone, Debug)]
+pub struct IntraopDevice<'a> {
+    /// Its attenuation volume in the `Device` frame (configuration 0's when placed by `T_{C0←D0}`).
+    pub volume: &'a PreparedVolume<Device>,
+    /// The point its rotations turn about, in the `Device` frame.
+    pub rotation_centre: Point<Device>,
+}
+
+/// One vertebra of the spine.
+#[derive(Clone, Debug)]
+pub struct SpineObject<'a> {
+    /// Its name (e.g. `vertebrae_L1`), reported with its pose.
+    pub name: String,
+    /// Its CT crop (in the `Ct` frame) and centroid (in the `Ct` frame).
+    pub object: VertebraObject<'a>,
+}
+
+/// The spine: the vertebrae to register and what else of the CT moves with them.
+#[derive(Clone, Debug)]
+pub struct IntraopSpine<'a> {
+    /// The vertebrae, in the order the result reports them.
+    pub vertebrae: Vec<SpineObject<'a>>,
+    /// The rest of the CT (soft tissue and ribs, the vertebrae removed), in the `Ct` frame:
+    /// it moves with the rigid spine and is the vertebrae's background afterwards.
+    pub context: Option<&'a PreparedVolume<Ct>>,
+}
+
+/// How the spine's registration starts.
+#[derive(Copy, Clone, Debug, PartialEq)]
+pub enum SpineInit {
+    /// From a given `T_{C0←CT}` (e.g. landmarks).
+    Manual(Pose<Carm, Ct>),
+    /// From the nominal AP set-up ([`nominal_ap`]): the vertebrae's mean centroid at the
+    /// isocentre `source_to_iso_mm` along the reference view's beam, then
+    /// [`workflows::automatic_rigid_spine`] with [`IntraopSettings::auto_init`].
+    Automatic {
+        /// Source to isocentre (mm).
+        source_to_iso_mm: f64,
+    },
+}
+
+/// Initial estimates.
+#[derive(Clone, Debug, PartialEq)]
+pub struct IntraopInit {
+    /// Per view `k` with device images, the device (configuration 0) in view `k`'s own source
+    /// frame (typed `Carm`, as a registration on that view alone sees it), e.g. from PnP on its
+    /// BBs or the nominal C-arm geometry.
+    pub device: Vec<Pose<Carm, Device>>,
+    /// The spine's start (needed with spine images).
+    pub spine: Option<SpineInit>,
+}
+
+/// An intra-operative registration problem.
+#[derive(Clone, Debug)]
+pub struct IntraopProblem<'a> {
+    /// The images; device images must cover every view from 0 to the last view of any image.
+    pub images: Vec<IntraopImage<'a>>,
+    /// The device model (needed with device images).
+    pub device: Option<IntraopDevice<'a>>,
+    /// `T_{D0←Dj}` per robot configuration `j` (tracker poses through the hand-eye
+    /// calibration; `configs[0]` normally identity).
+    pub configs: Vec<Pose<Device, Device>>,
+    /// The spine (needed with spine images).
+    pub spine: Option<IntraopSpine<'a>>,
+    /// Initial estimates.
+    pub init: IntraopInit,
+    /// Seed of every CMA-ES run (stage seeds are derived from it).
+    pub seed: u64,
+}
+
+/// The registration's settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct IntraopSettings {
+    /// Border crop at full resolution (px; xreg 50).
+    pub crop_px: usize,
+    /// Each view's joint device registration (eq. 1), or the only one with a single view.
+    pub device: Schedule,
+    /// The multi-view device refinement over every view and configuration (eq. 2), started
+    /// from the joint results.
+    pub device_refine: Schedule,
+    /// The rigid spine registration (eq. 3).
+    pub rigid_spine: Schedule,
+    /// Vertebra-by-vertebra (eq. 4).
+    pub vertebra: VertebraSettings,
+    /// The automatic initialisation's multi-start search (with [`SpineInit::Automatic`]).
+    pub auto_init: AutoInitSettings,
+}
+
+impl IntraopSettings {
+    /// `foramen register`'s defaults: the standard two-level schedule for the device (DRR step
+    /// 0.5 mm) and the rigid spine, its fine level alone for the multi-view device refinement
+    /// (step 0.5 mm) and for each vertebra (one sweep), the default automatic initialisation.
+    #[must_use]
+    pub fn standard() -> Self {
+        let mut device = Schedule::standard();
+        device.step_mm = 0.5;
+        let mut fine = Schedule::standard();
+        fine.levels.remove(0);
+        let mut device_refine = fine.clone();
+        device_refine.step_mm = 0.5;
+        Self {
+            crop_px: 50,
+            device,
+            device_refine,
+            rigid_spine: Schedule::standard(),
+            vertebra: VertebraSettings {
+                schedule: fine,
+                sweeps: 1,
+            },
+            auto_init: AutoInitSettings::default(),
+        }
+    }
+
+    /// [`IntraopSettings::standard`] with less work (docs/registration.md, "Speed", compares
+    /// the two on exported trials): the rigid spine is the coarse level alone at a
+    /// 4 mm DRR step (vertebra-by-vertebra refines it at the fine level, as the study does), the
+    /// per-view joint device searches are shorter (λ 12 × 30 generations coarse, 20 fine), the
+    /// multi-view refinement starts from the joint result with half the σ and 15 generations,
+    /// and each vertebra runs 25 generations.
+    #[must_use]
+    pub fn fast() -> Self {
+        let deg = core::f64::consts::PI / 180.0;
+        let mut s = Self::standard();
+        s.device.levels[0].population = 12;
+        s.device.levels[0].max_iterations = 30;
+        s.device.levels[1].max_iterations = 20;
+        let r = &mut s.device_refine.levels[0];
+        r.sigma = [0.75 * deg, 0.75 * deg, 0.75 * deg, 0.75, 0.75, 2.0];
+        r.max_iterations = 15;
+        r.margin_mm = 3.0;
+        s.rigid_spine.levels.truncate(1);
+        let c = &mut s.rigid_spine.levels[0];
+        c.step_factor = 4.0;
+        c.population = 16;
+        c.max_iterations = 30;
+        s.vertebra.schedule.levels[0].max_iterations = 25;
+        s
+    }
+
+    /// The pyramid factors device images need, in order, without repeats.
+    fn device_factors(&self) -> Vec<f64> {
+        union_factors(&[&self.device, &self.device_refine])
+    }
+
+    /// The pyramid factors spine images need.
+    fn spine_factors(&self, automatic: bool) -> Vec<f64> {
+        let mut s = vec![&self.rigid_spine, &self.vertebra.schedule];
+        if automatic {
+            s.push(&self.auto_init.search);
+        }
+        union_factors(&s)
+    }
+}
+
+fn union_factors(schedules: &[&Schedule]) -> Vec<f64> {
+    let mut f: Vec<f64> = Vec::new();
+    for s in schedules {
+        for d in s.factors() {
+            if !f.contains(&d) {
+                f.push(d);
+            }
+        }
+    }
+    f
+}
+
+/// One stage's report: what the controller's registration check and the timing report read.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StageReport {
+    /// Which registration: `joint_device` (one view), `joint_device_view{k}` and
+    /// `multi_view_device` (several views), `rigid_spine`, `vertebra_by_vertebra`.
+    pub stage: String,
+    /// Per level (vertebra-by-vertebra: per vertebra and level, in order): generations,
+    /// evaluations, stop reason, per-shot similarity, population spread.
+    pub levels: Vec<Outcome>,
+    /// Wall time of the stage's optimisation (s; image preparation excluded).
+    pub seconds: f64,
+    /// Per view (index = view), the worst final similarity (patch gradient-NCC cost over the
+    /// crop, 0 = perfect, 1 = uncorrelated) of the stage's images in that view; `None` where the
+    /// stage used no image of that view.
+    #[serde(default)]
+    pub view_cost: Vec<Option<f64>>,
+    /// Every final level (each vertebra's, for vertebra-by-vertebra) stopped on a tolerance
+    /// (TolFun or TolX), not a limit.
+    #[serde(default)]
+    pub converged: bool,
+    /// Largest rotation spread (rad) of a final level's last population.
+    #[serde(default)]
+    pub spread_rad: f64,
+    /// Largest translation spread (mm) of a final level's last population.
+    #[serde(default)]
+    pub spread_mm: f64,
+    /// Cost evaluations of the stage (CMA-ES and local refiner, every level).
+    #[serde(default)]
+    pub evaluations: usize,
+}
+
+impl StageReport {
+    /// A report from a run's levels; `finals` are the indices of the final levels, `shot_views`
+    /// the view of each shot (in shot order), `views` the number of views.
+    fn new(
+        stage: &str,
+        levels: Vec<Outcome>,
+        finals: &[usize],
+        shot_views: &[usize],
+        views: usize,
+        seconds: f64,
+    ) -> Self {
+        let mut view_cost: Vec<Option<f64>> = vec![None; views];
+        let (mut converged, mut spread_rad, mut spread_mm) = (true, 0.0f64, 0.0f64);
+        for &f in finals {
+            let Some(o) = levels.get(f) else { continue };
+            converged &= matches!(o.stop, StopReason::TolFun | StopReason::TolX);
+            for (s, c) in o.shot_similarity.iter().enumerate() {
+                if let Some(&k) = shot_views.get(s)
+                    && let Some(v) = view_cost.get_mut(k)
+                {
+                    *v = Some(v.map_or(*c, |w| w.max(*c)));
+                }
+            }
+            for (i, s) in o.final_population_spread.iter().enumerate() {
+                if i % 6 < 3 {
+                    spread_rad = spread_rad.max(*s);
+                } else {
+                    spread_mm = spread_mm.max(*s);
+                }
+            }
+        }
+        let evaluations = levels.iter().map(|l| l.evaluations + l.local_evaluations).sum();
+        Self {
+            stage: stage.to_string(),
+            levels,
+            seconds,
+            view_cost,
+            converged,
+            spread_rad,
+            spread_mm,
+            evaluations,
+        }
+    }
+}
+
+/// The quality metrics of the whole registration, over its final stages (the last device stage
+/// and vertebra-by-vertebra): what the controller verifies before any motion.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct IntraopQuality {
+    /// Per view, the worst final similarity of the final stages' images in it (1 − NCC);
+    /// `None` for a view no final stage used.
+    pub view_cost: Vec<Option<f64>>,
+    /// Every final stage converged ([`StageReport::converged`]).
+    pub converged: bool,
+    /// Largest rotation spread (rad) over the final stages.
+    pub spread_rad: f64,
+    /// Largest translation spread (mm) over the final stages.
+    pub spread_mm: f64,
+}
+
+/// What [`register`] found.
+#[derive(Clone, Debug)]
+pub struct IntraopResult {
+    /// `T_{C0←D0}`: the device (configuration 0) in the reference view (`None` without device
+    /// images).
+    pub device: Option<Pose<Carm, Device>>,
+    /// `T_{Ck←C0}` per view (view 0 the identity; recovered from the device with several views).
+    pub views: Vec<Pose<CarmView, Carm>>,
+    /// `T_{C0←CT}` of the rigid spine registration (`None` without spine images).
+    pub rigid_spine: Option<Pose<Carm, Ct>>,
+    /// Which start of the automatic initialisation won, and every start's final cost.
+    pub auto_init: Option<(usize, Vec<f64>)>,
+    /// Per vertebra, its name and `T_{C0←CT,m}`, in [`IntraopSpine::vertebrae`]'s order.
+    pub vertebrae: Vec<(String, Pose<Carm, Ct>)>,
+    /// Every stage, in the order run.
+    pub stages: Vec<StageReport>,
+    /// The quality metrics over the final stages.
+    pub quality: IntraopQuality,
+}
+
+/// The nominal AP set-up: the CT point `centre` (e.g. the spine's centre) at the isocentre,
+/// `source_to_iso_mm` along the reference view's beam, CT x along the image columns, CT −z down
+/// the rows, rays along CT +y.
+#[must_use]
+pub fn nominal_ap(centre: &Point<Ct>, source_to_iso_mm: f64) -> Pose<Carm, Ct> {
+    let ap = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(Matrix3::new(
+        1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.0, 0.0,
+    )));
+    Pose::from_parts(Vector3::new(0.0, 0.0, source_to_iso_mm) - ap * centre.coords.coords, ap)
+}
+
+fn setting(msg: String) -> RegistrationError {
+    RegistrationError::Setting(msg)
+}
+
+/// Prepares image `i` for `factors`: the image's scale relative to the reference pitch is
+/// snapped to 1e-6 (0.194/0.776 = 0.25 up to rounding).
+fn prepare(
+    problem: &IntraopProblem<'_>,
+    i: usize,
+    crop_px: usize,
+    factors: &[f64],
+) -> Result<PreparedImage, RegistrationError> {
+    let im = &problem.images[i];
+    let g = &im.geometry;
+    if !(g.pixel_mm.is_finite() && g.pixel_mm > 0.0) {
+        return Err(setting(format!(
+            "image {i}: pixel pitch {} mm must be positive",
+            g.pixel_mm
+        )));
+    }
+    let scale = ((REFERENCE_PIXEL_MM / g.pixel_mm * 1e6).round() / 1e6).min(1.0);
+    PreparedImage::new(im.image, g, crop_px, factors, scale, Pose::identity_between())
+        .map_err(|e| setting(format!("image {i}: {e}")))
+}
+
+/// Runs the whole intra-operative registration: with device images, the device per view
+/// (joint over its configurations) and, with several views, the multi-view device refinement
+/// that recovers the views `T_{Ck←C0}`; with spine images, the rigid spine (from
+/// [`IntraopInit::spine`]) in the reference view's spine image, then vertebra by vertebra in
+/// every view's spine image. `on_stage` is called after each stage with its report. Seeds: the
+/// device per view `seed + 100·k`, the refinement `seed + 1000`, the rigid spine `seed + 1`,
+/// vertebra-by-vertebra `seed + 2`.
+///
+/// # Errors
+/// [`RegistrationError::Setting`] naming the input for inconsistent inputs (missing model,
+/// spine or initial estimates, views without device images, a configuration without its pose,
+/// an image that cannot be prepared); otherwise the workflows' errors.
+#[allow(clippy::too_many_lines)]
+pub fn register(
+    problem: &IntraopProblem<'_>,
+    settings: &IntraopSettings,
+    on_stage: &mut dyn FnMut(&StageReport),
+) -> Result<IntraopResult, RegistrationError> {
+    let seed = problem.seed;
+    let mut stages: Vec<StageReport> = Vec::new();
+    let mut report = |r: StageReport, stages: &mut Vec<StageReport>| {
+        on_stage(&r);
+        stages.push(r);
+    };
+    let n_views = problem.images.iter().map(|i| i.view + 1).max().unwrap_or(0);
+
+    // Device: per view, its configurations in order.
+    let device_factors = settings.device_factors();
+    let mut device_images: Vec<Vec<(usize, PreparedImage)>> = vec![Vec::new(); n_views];
+    for (i, im) in problem.images.iter().enumerate() {
+        if im.kind == ImageKind::Device {
+            device_images[im.view].push((im.config, prepare(problem, i, settings.crop_px, &device_factors)?));
+        }
+    }
+    let mut views: Vec<Pose<CarmView, Carm>> = vec![Pose::identity_between()];
+    let mut device_pose: Option<Pose<Carm, Device>> = None;
+    let mut final_device_stage = None;
+    if device_images.iter().any(|v| !v.is_empty()) {
+        let model = problem
+            .device
+            .as_ref()
+            .ok_or_else(|| setting("device images need the device model".into()))?;
+        if device_images.iter().any(Vec::is_empty) {
+            return Err(setting(
+                "device images: every view from 0 to the last must have some".into(),
+            ));
+        }
+        let inits = &problem.init.device;
+        if inits.len() != device_images.len() {
+            return Err(setting(format!(
+                "init.device has {} poses for {} views with device images",
+                inits.len(),
+                device_images.len()
+            )));
+        }
+        // Each view's images in configuration order, with their relative poses (those of
+        // view 0's configurations).
+        let mut per_view: Vec<Vec<PreparedImage>> = Vec::new();
+        let mut rel = Vec::new();
+        for v in &device_images {
+            let mut v: Vec<&(usize, PreparedImage)> = v.iter().collect();
+            v.sort_by_key(|(c, _)| *c);
+            if rel.is_empty() {
+                for (c, _) in &v {
+                    rel.push(
+                        *problem
+                            .configs
+                            .get(*c)
+                            .ok_or_else(|| setting(format!("configuration {c} has no entry in configs")))?,
+                    );
+                }
+            }
+            per_view.push(v.into_iter().map(|(_, p)| p.clone()).collect());
+        }
+        if per_view.len() == 1 {
+            let t = Instant::now();
+            let r = workflows::device(
+                &per_view[0],
+                model.volume,
+                &model.rotation_centre,
+                inits[0],
+                &rel,
+                &settings.device,
+                seed,
+            )
+            .map_err(|e| setting(format!("device registration: {e}")))?;
+            let finals = [r.run.levels.len().saturating_sub(1)];
+            let shot_views = vec![0; per_view[0].len()];
+            let s = t.elapsed().as_secs_f64();
+            report(
+                StageReport::new("joint_device", r.run.levels, &finals, &shot_views, n_views, s),
+                &mut stages,
+            );
+            device_pose = Some(r.pose);
+        } else {
+            // The multi-view device registration (workflows::multi_view_device), stage by stage.
+            let mut found = Vec::with_capacity(per_view.len());
+            for (k, imgs) in per_view.iter().enumerate() {
+                let t = Instant::now();
+                let r = workflows::device(
+                    imgs,
+                    model.volume,
+                    &model.rotation_centre,
+                    inits[k],
+                    &rel,
+                    &settings.device,
+                    seed.wrapping_add(100 * k as u64),
+                )
+                .map_err(|e| setting(format!("multi-view device registration: {e}")))?;
+                let finals = [r.run.levels.len().saturating_sub(1)];
+                let shot_views = vec![k; imgs.len()];
+                let s = t.elapsed().as_secs_f64();
+                report(
+                    StageReport::new(
+                        &format!("joint_device_view{k}"),
+                        r.run.levels,
+                        &finals,
+                        &shot_views,
+                        n_views,
+                        s,
+                    ),
+                    &mut stages,
+                );
+                found.push(r.pose);
+            }
+            let t = Instant::now();
+            views = found.iter().map(|p| workflows::view_from_ref(p, &found[0])).collect();
+            let r = workflows::device_in_views(
+                &per_view,
+                &views,
+                model.volume,
+                &model.rotation_centre,
+                found[0],
+                &rel,
+                &settings.device_refine,
+                seed.wrapping_add(1000),
+            )
+            .map_err(|e| setting(format!("multi-view device registration: {e}")))?;
+            let finals = [r.run.levels.len().saturating_sub(1)];
+            let shot_views: Vec<usize> = per_view
+                .iter()
+                .enumerate()
+                .flat_map(|(k, v)| std::iter::repeat_n(k, v.len()))
+                .collect();
+            let s = t.elapsed().as_secs_f64();
+            report(
+                StageReport::new("multi_view_device", r.run.levels, &finals, &shot_views, n_views, s),
+                &mut stages,
+            );
+            device_pose = Some(r.pose);
+        }
+        final_device_stage = Some(stages.len() - 1);
+    }
+
+    // Spine.
+    let spine_idx: Vec<usize> = (0..problem.images.len())
+        .filter(|&i| problem.images[i].kind == ImageKind::Spine)
+        .collect();
+    let mut rigid_spine = None;
+    let mut auto_init = None;
+    let mut vertebrae = Vec::new();
+    let mut final_spine_stage = None;
+    if !spine_idx.is_empty() {
+        let spine = problem
+            .spine
+            .as_ref()
+            .ok_or_else(|| setting("spine images need the spine's vertebrae".into()))?;
+        let init = problem
+            .init
+            .spine
+            .ok_or_else(|| setting("spine images need init.spine or init.automatic".into()))?;
+        let factors = settings.spine_factors(matches!(init, SpineInit::Automatic { .. }));
+        // The reference view's image first (the rigid spine registers in it), then the others.
+        let mut by_view: Vec<(usize, PreparedImage)> = Vec::new();
+        for &i in &spine_idx {
+            let k = problem.images[i].view;
+            let mut p = prepare(problem, i, settings.crop_px, &factors)?;
+            p.view_from_ref = *views.get(k).ok_or_else(|| {
+                setting(format!(
+                    "spine image {i} is in view {k}, but only {} views are known (device images recover them)",
+                    views.len()
+                ))
+            })?;
+            if k == 0 {
+                by_view.insert(0, (k, p));
+            } else {
+                by_view.push((k, p));
+            }
+        }
+        let shot_views: Vec<usize> = by_view.iter().map(|(k, _)| *k).collect();
+        let by_view: Vec<PreparedImage> = by_view.into_iter().map(|(_, p)| p).collect();
+        let verts: Vec<VertebraObject<'_>> = spine.vertebrae.iter().map(|v| v.object).collect();
+        let t = Instant::now();
+        let rigid = match init {
+            SpineInit::Manual(start) => workflows::rigid_spine(
+                &by_view[..1],
+                &verts,
+                spine.context,
+                start,
+                &settings.rigid_spine,
+                seed.wrapping_add(1),
+            )
+            .map_err(|e| setting(format!("rigid spine registration: {e}")))?,
+            SpineInit::Automatic { source_to_iso_mm } => {
+                if !(source_to_iso_mm.is_finite() && source_to_iso_mm > 0.0) {
+                    return Err(setting(format!(
+                        "init.automatic.source_to_iso_mm = {source_to_iso_mm}: must be a positive distance"
+                    )));
+                }
+                let n = verts.len().max(1) as f64;
+                let c = verts.iter().fold(Vector3::zeros(), |s, v| s + v.centroid.coords.coords) / n;
+                let nominal = nominal_ap(&Point::from(nalgebra::Point3::from(c)), source_to_iso_mm);
+                let r = workflows::automatic_rigid_spine(
+                    &by_view[..1],
+                    &verts,
+                    spine.context,
+                    nominal,
+                    &settings.auto_init,
+                    &settings.rigid_spine,
+                    seed.wrapping_add(1),
+                )
+                .map_err(|e| setting(format!("automatic spine initialisation: {e}")))?;
+                tracing::info!(start = r.start, costs = ?r.start_costs, "automatic initialisation");
+                auto_init = Some((r.start, r.start_costs));
+                r.registered
+            }
+        };
+        let finals = [rigid.run.levels.len().saturating_sub(1)];
+        let s = t.elapsed().as_secs_f64();
+        report(
+            StageReport::new("rigid_spine", rigid.run.levels, &finals, &shot_views[..1], n_views, s),
+            &mut stages,
+        );
+        rigid_spine = Some(rigid.pose);
+        let t = Instant::now();
+        let est = vec![rigid.pose; verts.len()];
+        let vbv = workflows::vertebra_by_vertebra(
+            &by_view,
+            &verts,
+            spine.context.map(|c| (c, rigid.pose)),
+            &est,
+            &settings.vertebra,
+            seed.wrapping_add(2),
+        )
+        .map_err(|e| setting(format!("vertebra-by-vertebra registration: {e}")))?;
+        // Each vertebra's final level, in the last sweep (the earlier sweeps' are superseded).
+        let per = settings.vertebra.schedule.levels.len();
+        let finals: Vec<usize> = (0..verts.len())
+            .map(|m| vbv.run.levels.len() - (verts.len() - m - 1) * per - 1)
+            .collect();
+        let s = t.elapsed().as_secs_f64();
+        report(
+            StageReport::new("vertebra_by_vertebra", vbv.run.levels, &finals, &shot_views, n_views, s),
+            &mut stages,
+        );
+        final_spine_stage = Some(stages.len() - 1);
+        vertebrae = spine
+            .vertebrae
+            .iter()
+            .zip(&vbv.pose)
+            .map(|(v, p)| (v.name.clone(), *p))
+            .collect();
+    }
+    let mut quality = IntraopQuality {
+        view_cost: vec![None; n_views],
+        converged: true,
+        spread_rad: 0.0,
+        spread_mm: 0.0,
+    };
+    for s in [final_device_stage, final_spine_stage].into_iter().flatten() {
+        let r = &stages[s];
+        quality.converged &= r.converged;
+        quality.spread_rad = quality.spread_rad.max(r.spread_rad);
+        quality.spread_mm = quality.spread_mm.max(r.spread_mm);
+        for (q, c) in quality.view_cost.iter_mut().zip(&r.view_cost) {
+            if let Some(c) = c {
+                *q = Some(q.map_or(*c, |w: f64| w.max(*c)));
+            }
+        }
+    }
+    Ok(IntraopResult {
+        device: device_pose,
+        views,
+        rigid_spine,
+        auto_init,
+        vertebrae,
+        stages,
+        quality,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use foramen_geometry::{Frame, Voxel};
+    use foramen_imaging::drr::{DrrObject, DrrSettings, render};
+    use foramen_imaging::volume::Volume;
+
+    /// A small asymmetric phantom, 1 mm voxels, centred on its frame.
+    fn phantom<F: Frame>() -> Volume<F> {
+        let n = 16;
+        let data = (0..n * n * n)
+            .map(|p| {
+                let (i, j, k) = (p % n, (p / n) % n, p / (n * n));
+                let rod = (i as f64 - 5.0).powi(2) + (j as f64 - 9.0).powi(2) < 5.0;
+                let ball = (i as f64 - 11.0).powi(2) + (j as f64 - 5.0).powi(2) + (k as f64 - 8.0).powi(2) < 7.0;
+                0.01 + if rod { 0.05 } else { 0.0 } + if ball { 0.08 } else { 0.0 }
+            })
+            .collect();
+        let c = -(n as f64 - 1.0) / 2.0;
+        Volume::new(
+            [n; 3],
+            [1.0; 3],
+            Pose::<F, Voxel>::from_parts(Vector3::new(c, c, c), UnitQuaternion::identity()),
+            data,
+        )
+        .unwrap()
+    }
+
+    /// 1536 CIOS pixels binned 8×: the 0.125 level's scale.
+    fn camera() -> CarmGeometry {
+        CarmGeometry::centred(192, 192, REFERENCE_PIXEL_MM * 8.0, 1020.0)
+    }
+
+    fn one_level() -> Schedule {
+        let mut s = Schedule::standard();
+        s.levels.truncate(1);
+        s.levels[0].population = 6;
+        s.levels[0].max_iterations = 3;
+        s
+    }
+
+    fn small_settings() -> IntraopSettings {
+        let s = one_level();
+        IntraopSettings {
+            crop_px: 8,
+            device: s.clone(),
+            device_refine: s.clone(),
+            rigid_spine: s.clone(),
+            vertebra: VertebraSettings { schedule: s, sweeps: 1 },
+            auto_init: AutoInitSettings::default(),
+        }
+    }
+
+    struct DeviceScene {
+        model: Volume<Device>,
+        views: Vec<Pose<CarmView, Carm>>,
+        configs: Vec<Pose<Device, Device>>,
+        images: Vec<Vec<Image>>,
+        init: Vec<Pose<Carm, Device>>,
+    }
+
+    fn device_scene() -> DeviceScene {
+        let model = phantom::<Device>();
+        let iso = Vector3::new(0.0, 0.0, 700.0);
+        let views: Vec<Pose<CarmView, Carm>> = [0.0f64, 0.35]
+            .iter()
+            .map(|a| {
+                let r = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), *a);
+                Pose::<Carm, CarmView>::from_parts(iso - r * iso, r).inverse()
+            })
+            .collect();
+        let truth: Pose<Carm, Device> = Pose::from_parts(
+            Vector3::new(-3.0, 4.0, 690.0),
+            UnitQuaternion::from_euler_angles(0.4, 0.2, -0.3),
+        );
+        let configs: Vec<Pose<Device, Device>> = vec![
+            Pose::identity(),
+            Pose::from_parts(
+                Vector3::new(6.0, -3.0, 2.0),
+                UnitQuaternion::from_euler_angles(0.1, 0.1, -0.1),
+            ),
+        ];
+        let images = views
+            .iter()
+            .map(|v| {
+                configs
+                    .iter()
+                    .map(|c| {
+                        render(
+                            &camera(),
+                            &[DrrObject::new(&model, truth * *c).in_view(v)],
+                            &DrrSettings::default(),
+                        )
+                    })
+                    .collect()
+            })
+            .collect();
+        let init = views
+            .iter()
+            .map(|v| {
+                let t: Pose<CarmView, Device> = *v * truth;
+                let t: Pose<Carm, Device> = Pose::from_isometry(*t.isometry());
+                Pose::<Carm, Carm>::from_parts(Vector3::new(2.0, -1.0, 3.0), UnitQuaternion::identity()) * t
+            })
+            .collect();
+        DeviceScene {
+            model,
+            views,
+            configs,
+            images,
+            init,
+        }
+    }
+
+    fn device_problem<'a>(s: &'a DeviceScene, prepared: &'a PreparedVolume<Device>) -> IntraopProblem<'a> {
+        let mut images = Vec::new();
+        // Out of order on purpose: the registration sorts by view and configuration.
+        for (k, v) in s.images.iter().enumerate().rev() {
+            for (j, image) in v.iter().enumerate().rev() {
+                images.push(IntraopImage {
+                    image,
+                    geometry: camera(),
+                    kind: ImageKind::Device,
+                    view: k,
+                    config: j,
+                });
+            }
+        }
+        IntraopProblem {
+            images,
+            device: Some(IntraopDevice {
+                volume: prepared,
+                rotation_centre: Point::origin(),
+            }),
+            configs: s.configs.clone(),
+            spine: None,
+            init: IntraopInit {
+                device: s.init.clone(),
+                spine: None,
+            },
+            seed: 9,
+        }
+    }
+
+    #[test]
+    fn the_multi_view_device_stages_are_the_workflow_bit_for_bit() {
+        let scene = device_scene();
+        let prepared = PreparedVolume::new(&scene.model);
+        let settings = small_settings();
+        let problem = device_problem(&scene, &prepared);
+        let mut seen = Vec::new();
+        let got = register(&problem, &settings, &mut |s| seen.push(s.stage.clone())).unwrap();
+
+        let factors = settings.device_factors();
+        let prepared_images: Vec<Vec<PreparedImage>> = scene
+            .images
+            .iter()
+            .map(|v| {
+                v.iter()
+                    .map(|img| {
+                        PreparedImage::new(img, &camera(), 8, &factors, 0.125, Pose::identity_between()).unwrap()
+                    })
+                    .collect()
+            })
+            .collect();
+        let want = workflows::multi_view_device(
+            &prepared_images,
+            &prepared,
+            &Point::origin(),
+            &scene.init,
+            &scene.configs,
+            &settings.device,
+            &settings.device_refine,
+            9,
+        )
+        .unwrap();
+        assert_eq!(got.device.unwrap().to_array(), want.device.to_array());
+        let arrays = |v: &[Pose<CarmView, Carm>]| v.iter().map(Pose::to_array).collect::<Vec<_>>();
+        assert_eq!(arrays(&got.views), arrays(&want.views));
+        assert_eq!(seen, ["joint_device_view0", "joint_device_view1", "multi_view_device"]);
+        assert_eq!(got.stages.len(), want.runs.len());
+        for (a, b) in got.stages.iter().zip(&want.runs) {
+            assert_eq!(a.levels, b.levels);
+            assert!(a.seconds.is_finite() && a.seconds >= 0.0);
+            assert_eq!(a.evaluations, b.levels.iter().map(|l| l.evaluations).sum::<usize>());
+            assert!(a.evaluations > 0);
+        }
+        // The refinement sees both views; each joint stage its own.
+        let last = got.stages.last().unwrap();
+        assert!(last.view_cost.iter().all(Option::is_some), "{:?}", last.view_cost);
+        assert!(got.stages[1].view_cost[0].is_none() && got.stages[1].view_cost[1].is_some());
+        let worst0 = last.levels[0].shot_similarity[..2]
+            .iter()
+            .copied()
+            .fold(f64::MIN, f64::max);
+        assert_eq!(got.quality.view_cost[0], Some(worst0));
+        // Three generations cannot meet the tolerances.
+        assert!(!got.quality.converged);
+        assert!(got.quality.spread_mm > 0.0 && got.quality.spread_rad > 0.0);
+        assert!(got.rigid_spine.is_none() && got.vertebrae.is_empty());
+        // View 0 is the reference; the side view (20° from it) is recovered nearer the truth
+        // than the reference is (three generations of λ = 6 leave it some degrees off).
+        let v0 = got.views[0].to_array();
+        assert!(
+            v0[..3].iter().all(|t| t.abs() < 1e-9) && (v0[3] - 1.0).abs() < 1e-12,
+            "{v0:?}"
+        );
+        let e = scene.views[1].inverse() * got.views[1];
+        assert!(e.rotation().angle() < 10f64.to_radians(), "{}", e.rotation().angle());
+    }
+
+    #[test]
+    fn inconsistent_problems_are_errors_naming_the_input() {
+        let scene = device_scene();
+        let prepared = PreparedVolume::new(&scene.model);
+        let settings = small_settings();
+        let msg = |p: &IntraopProblem<'_>| register(p, &settings, &mut |_| {}).unwrap_err().to_string();
+
+        let mut p = device_problem(&scene, &prepared);
+        p.device = None;
+        assert!(msg(&p).contains("device model"), "{}", msg(&p));
+
+        let mut p = device_problem(&scene, &prepared);
+        p.init.device.pop();
+        assert!(msg(&p).contains("init.device has 1 poses for 2 views"), "{}", msg(&p));
+
+        let mut p = device_problem(&scene, &prepared);
+        p.configs.pop();
+        assert!(msg(&p).contains("configuration 1"), "{}", msg(&p));
+
+        // A view without device images.
+        let mut p = device_problem(&scene, &prepared);
+        p.images[0].view = 3;
+        assert!(msg(&p).contains("every view"), "{}", msg(&p));
+
+        let mut p = device_problem(&scene, &prepared);
+        p.images[1].geometry.pixel_mm = 0.0;
+        assert!(msg(&p).starts_with("image 1:"), "{}", msg(&p));
+
+        // Spine images without the spine or its start.
+        let mut p = device_problem(&scene, &prepared);
+        p.images.push(IntraopImage {
+            kind: ImageKind::Spine,
+            view: 0,
+            ..p.images[0]
+        });
+        assert!(msg(&p).contains("spine's vertebrae"), "{}", msg(&p));
+    }
+
+    #[test]
+    fn a_two_vertebra_spine_reports_each_vertebras_final_level() {
+        let vol = phantom::<Ct>();
+        let prepared = PreparedVolume::new(&vol);
+        let centre = Point::<Ct>::origin();
+        let g = camera();
+        // Two copies 20 mm apart along CT z, seen AP at 700 mm.
+        let a = Pose::<Ct, Ct>::from_parts(Vector3::new(0.0, 0.0, 10.0), UnitQuaternion::identity());
+        let b = Pose::<Ct, Ct>::from_parts(Vector3::new(0.0, 0.0, -10.0), UnitQuaternion::identity());
+        let truth = nominal_ap(&centre, 700.0);
+        let image = render(
+            &g,
+            &[DrrObject::new(&vol, truth * a), DrrObject::new(&vol, truth * b)],
+            &DrrSettings::default(),
+        );
+        // The vertebra objects sit at their offsets through their own prepared volumes: model
+        // them as one crop each by shifting the start instead (both share the CT frame here).
+        let objects = [
+            VertebraObject {
+                volume: &prepared,
+                centroid: centre,
+            },
+            VertebraObject {
+                volume: &prepared,
+                centroid: centre,
+            },
+        ];
+        let start =
+            Pose::<Carm, Carm>::from_parts(Vector3::new(1.5, -1.0, 2.0), UnitQuaternion::identity()) * truth * a;
+        let mut settings = small_settings();
+        settings.vertebra.sweeps = 2;
+        let problem = IntraopProblem {
+            images: vec![IntraopImage {
+                image: &image,
+                geometry: g,
+                kind: ImageKind::Spine,
+                view: 0,
+                config: 0,
+            }],
+            device: None,
+            configs: Vec::new(),
+            spine: Some(IntraopSpine {
+                vertebrae: objects
+                    .iter()
+                    .enumerate()
+                    .map(|(i, o)| SpineObject {
+                        name: format!("v{i}"),
+                        object: *o,
+                    })
+                    .collect(),
+                context: None,
+            }),
+            init: IntraopInit {
+                device: Vec::new(),
+                spine: Some(SpineInit::Manual(start)),
+            },
+            seed: 3,
+        };
+        let r = register(&problem, &settings, &mut |_| {}).unwrap();
+        assert_eq!(r.stages.len(), 2);
+        assert_eq!(r.stages[0].stage, "rigid_spine");
+        let vbv = &r.stages[1];
+        // Two sweeps over two vertebrae, one level each.
+        assert_eq!(vbv.levels.len(), 4);
+        let worst = vbv.levels[2].shot_similarity[0].max(vbv.levels[3].shot_similarity[0]);
+        assert_eq!(vbv.view_cost, vec![Some(worst)]);
+        assert_eq!(r.quality.view_cost, vec![Some(worst)]);
+        assert_eq!(
+            r.vertebrae.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>(),
+            ["v0", "v1"]
+        );
+        assert!(r.device.is_none() && r.views.len() == 1 && r.auto_init.is_none());
+
+        let mut p = problem.clone();
+        p.init.spine = None;
+        assert!(
+            register(&p, &settings, &mut |_| {})
+                .unwrap_err()
+                .to_string()
+                .contains("init.spine or init.automatic")
+        );
+        p.init.spine = Some(SpineInit::Automatic { source_to_iso_mm: -1.0 });
+        assert!(
+            register(&p, &settings, &mut |_| {})
+                .unwrap_err()
+                .to_string()
+                .contains("source_to_iso_mm")
+        );
+    }
+}
