@@ -2,10 +2,12 @@
 //! multi-view device → rigid spine → vertebra by vertebra) with the `fast` and `standard`
 //! settings, on reduced problems built here:
 //!
-//! * `intraop_ct_ci_2vert_{fast,standard}`: the example CT (when `scripts/fetch-ct.sh` has put it
-//!   in `.cache/diffdrr/example-ct` or `FORAMEN_CT_DIR` names it; skipped with a notice
-//!   otherwise), trial 0 of the CI preset (3 views, 2 device configurations, 384² images) with
-//!   two vertebrae (L1, L2) instead of five;
+//! * `intraop_ct/ci_{1,3}view_2vert_{fast,standard}`: the example CT (when
+//!   `scripts/fetch-ct.sh` has put it in `.cache/diffdrr/example-ct` or `FORAMEN_CT_DIR` names
+//!   it; skipped with a notice otherwise), trial 0 of the CI preset (2 device configurations,
+//!   384² images) with two vertebrae (L1, L2) instead of five, in its reference view alone or in
+//!   all 3 views (each sample of that one is a minute or more: select with a filter, e.g.
+//!   `cargo bench --bench intraop -- 1view`);
 //! * `intraop_phantom_fast`: synthetic phantoms (a 16 mm device and two 16 mm "vertebrae",
 //!   3 views, 2 configurations, 384²), always.
 //!
@@ -75,8 +77,8 @@ fn example_ct(c: &mut Criterion) {
     let setup = sample(&anatomy, &config, 20221101, 0);
     let sim = simulate(&anatomy, &prepared, &setup, &config);
     let g = foramen_study::trial::detector(&config);
-    let problem = IntraopProblem {
-        images: images(&sim.spine, &sim.device, g),
+    let problem = |views: usize| IntraopProblem {
+        images: images(&sim.spine[..views], &sim.device[..views], g),
         device: Some(IntraopDevice {
             volume: &prepared,
             rotation_centre: model.rotation_centre,
@@ -95,19 +97,22 @@ fn example_ct(c: &mut Criterion) {
             context: Some(&anatomy.prepared_background),
         }),
         init: IntraopInit {
-            device: setup.device_init.clone(),
+            device: setup.device_init[..views].to_vec(),
             spine: Some(SpineInit::Manual(setup.spine_init)),
         },
         seed: 20221101,
     };
     let mut group = c.benchmark_group("intraop_ct");
     group.sample_size(10).warm_up_time(Duration::from_millis(1));
-    for (name, settings) in [
-        ("ci_2vert_fast", IntraopSettings::fast()),
-        ("ci_2vert_standard", IntraopSettings::standard()),
+    // One view (joint device, rigid spine, two vertebrae), then the whole 3-view pipeline.
+    for (name, views, settings) in [
+        ("ci_1view_2vert_fast", 1, IntraopSettings::fast()),
+        ("ci_1view_2vert_standard", 1, IntraopSettings::standard()),
+        ("ci_3view_2vert_fast", 3, IntraopSettings::fast()),
     ] {
+        let p = problem(views);
         group.bench_function(name, |b| {
-            b.iter(|| black_box(register(black_box(&problem), &settings, &mut |_| {}).expect("registration")));
+            b.iter(|| black_box(register(black_box(&p), &settings, &mut |_| {}).expect("registration")));
         });
     }
     group.finish();

@@ -175,6 +175,10 @@ pub struct SettingsSpec {
     /// `IntraopSettings::standard`) or `fast` (`IntraopSettings::fast`).
     #[serde(default)]
     pub preset: Option<String>,
+    /// The complete settings (`IntraopSettings` as JSON: every schedule), replacing the preset
+    /// and the overrides above (`crop_px` included).
+    #[serde(default)]
+    pub intraop: Option<IntraopSettings>,
 }
 
 fn default_crop() -> usize {
@@ -215,7 +219,7 @@ pub struct ResultFile {
     pub version: u32,
     /// The seed used.
     pub seed: u64,
-    /// The settings preset used (`standard` or `fast`).
+    /// The settings preset used (`standard` or `fast`; `custom` with `settings.intraop`).
     #[serde(default)]
     pub preset: String,
     /// `T_{C0←D0}`.
@@ -369,6 +373,9 @@ fn load(path: &Path) -> Result<Loaded, String> {
 /// the multi-view device refinement, `device_step_mm` for both device schedules).
 fn intraop_settings(spec: &ProblemSpec) -> Result<IntraopSettings, String> {
     let s = &spec.settings;
+    if let Some(all) = &s.intraop {
+        return Ok(all.clone());
+    }
     let mut out = match s.preset.as_deref().unwrap_or("standard") {
         "standard" => IntraopSettings::standard(),
         "fast" => IntraopSettings::fast(),
@@ -517,7 +524,11 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
     let result = ResultFile {
         version: 1,
         seed: spec.settings.seed,
-        preset: spec.settings.preset.clone().unwrap_or_else(|| "standard".into()),
+        preset: if spec.settings.intraop.is_some() {
+            "custom (settings.intraop)".into()
+        } else {
+            spec.settings.preset.clone().unwrap_or_else(|| "standard".into())
+        },
         device: r.device.as_ref().map(Pose::to_array),
         views: r.views.iter().map(Pose::to_array).collect(),
         rigid_spine: r.rigid_spine.as_ref().map(Pose::to_array),

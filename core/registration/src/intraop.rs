@@ -163,19 +163,27 @@ impl IntraopSettings {
         }
     }
 
-    /// [`IntraopSettings::standard`] with less work (docs/registration.md, "Speed", compares
-    /// the two on exported trials): the rigid spine is the coarse level alone at a
-    /// 4 mm DRR step (vertebra-by-vertebra refines it at the fine level, as the study does), the
-    /// per-view joint device searches are shorter (λ 12 × 30 generations coarse, 20 fine), the
-    /// multi-view refinement starts from the joint result with half the σ and 15 generations,
-    /// and each vertebra runs 25 generations.
+    /// [`IntraopSettings::standard`] with about a third of its CPU time. **Not yet as accurate**:
+    /// on the exported full-preset trials measured (docs/registration.md, "Speed") the device
+    /// and vertebra errors were 1.1–1.7 mm and 1.2–1.3 mm against the standard settings'
+    /// 0.38 mm and 0.29 mm, so `standard` stays the default. What it changes:
+    ///
+    /// * the rigid spine is its coarse level alone (λ 16 × 30 generations, the whole CT at a
+    ///   4 mm DRR step), as the study does: vertebra-by-vertebra refines it at the fine level,
+    ///   and the standard fine level over the whole CT was two thirds of the standard time;
+    /// * the per-view joint device registrations render the device at a 1 mm DRR step (2 mm on
+    ///   the coarse level) instead of 0.5 mm, with the standard populations and generations;
+    /// * the multi-view device refinement (still at 0.5 mm) starts from the joint result with
+    ///   half the σ (0.75°, 0.75 mm, 2 mm in depth), a 3 mm margin and 15 generations.
+    ///
+    /// The vertebrae keep the standard schedule. Shorter per-view joint searches (λ 12 × 30
+    /// coarse, 20 fine generations) were measured and left out: the recovered views come from
+    /// them, and a side view lost 0.7°, which doubled the vertebrae's error.
     #[must_use]
     pub fn fast() -> Self {
         let deg = core::f64::consts::PI / 180.0;
         let mut s = Self::standard();
-        s.device.levels[0].population = 12;
-        s.device.levels[0].max_iterations = 30;
-        s.device.levels[1].max_iterations = 20;
+        s.device.step_mm = 1.0;
         let r = &mut s.device_refine.levels[0];
         r.sigma = [0.75 * deg, 0.75 * deg, 0.75 * deg, 0.75, 0.75, 2.0];
         r.max_iterations = 15;
@@ -185,7 +193,6 @@ impl IntraopSettings {
         c.step_factor = 4.0;
         c.population = 16;
         c.max_iterations = 30;
-        s.vertebra.schedule.levels[0].max_iterations = 25;
         s
     }
 
@@ -863,6 +870,22 @@ mod tests {
         );
         let e = scene.views[1].inverse() * got.views[1];
         assert!(e.rotation().angle() < 10f64.to_radians(), "{}", e.rotation().angle());
+    }
+
+    #[test]
+    fn the_presets_round_trip_through_json_and_fast_does_less() {
+        for s in [IntraopSettings::standard(), IntraopSettings::fast()] {
+            let text = serde_json::to_string(&s).unwrap();
+            assert_eq!(serde_json::from_str::<IntraopSettings>(&text).unwrap(), s);
+            assert_eq!(s.device_factors(), [0.125, 0.25]);
+            assert_eq!(s.spine_factors(true), [0.125, 0.25]);
+        }
+        let (std, fast) = (IntraopSettings::standard(), IntraopSettings::fast());
+        let evals = |s: &Schedule| s.levels.iter().map(|l| l.population * l.max_iterations).sum::<usize>();
+        assert!(evals(&fast.rigid_spine) < evals(&std.rigid_spine) / 2);
+        assert!(evals(&fast.device_refine) < evals(&std.device_refine));
+        assert!(fast.device.step_mm > std.device.step_mm);
+        assert_eq!(fast.vertebra, std.vertebra);
     }
 
     #[test]
