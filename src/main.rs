@@ -6,6 +6,7 @@
 
 mod calibrate_cmd;
 mod drr_cmd;
+mod evaluate_cmd;
 mod peak_memory;
 mod plan_cmd;
 mod register_cmd;
@@ -67,7 +68,8 @@ enum Cmd {
     /// (intrinsics and pose, or source and detector corners) to `.npy`, PNG or DICOM
     /// (docs/drr.md).
     Drr(drr_cmd::DrrArgs),
-    /// Check an injection plan against its CT, or exchange it with 3D Slicer.
+    /// Injection plans: propose, render review pictures, check against the CT, exchange with
+    /// 3D Slicer.
     Plan {
         #[command(subcommand)]
         command: plan_cmd::PlanCmd,
@@ -75,6 +77,9 @@ enum Cmd {
     /// System calibration: `needle FILE`, `hand-eye FILE [--needle N]` from files, or
     /// `--simulate` (the simulated operating room, the paper's figures beside ours).
     Calibrate(calibrate_cmd::CalibrateArgs),
+    /// Post-operative evaluation of achieved needle tips against a plan: tip and orientation
+    /// errors, inside-zone verdicts, the Table II summary and a CSV (docs/planning.md).
+    Evaluate(evaluate_cmd::EvaluateArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -171,6 +176,7 @@ fn main() -> ExitCode {
         Cmd::Drr(args) => drr_cmd::drr_cmd(&args),
         Cmd::Plan { command } => plan_cmd::plan_cmd(&command),
         Cmd::Calibrate(args) => calibrate_cmd::calibrate_cmd(&args),
+        Cmd::Evaluate(args) => evaluate_cmd::evaluate_cmd(&args),
         Cmd::Log {
             command: LogCmd::Inspect { log },
         } => inspect_cmd(&log),

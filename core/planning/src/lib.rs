@@ -7,10 +7,12 @@
 #![forbid(unsafe_code)]
 
 pub mod check;
-pub mod construct;
 pub mod edt;
+pub mod evaluate;
 pub mod plan;
 pub mod polytope;
+pub mod propose;
+pub mod render;
 pub mod slicer;
 
 pub use check::{Anatomy, CheckConfig, TargetReport, check_plan};
