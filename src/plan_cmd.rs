@@ -28,7 +28,8 @@ pub enum PlanCmd {
     /// Render review pictures (PNG) of every target: CT slices along and across the needle
     /// with the needle, target, entry and zone drawn, and an index.md listing them.
     Render(RenderArgs),
-    /// Write the plan's trajectories (Line) and zones (ClosedCurve) as Slicer Markups JSON.
+    /// Write the plan's trajectories (Line) and zones (ClosedCurve, or Plane per face) as
+    /// Slicer Markups JSON.
     ExportSlicer {
         /// The plan.
         plan: PathBuf,
@@ -37,6 +38,9 @@ pub enum PlanCmd {
         /// Store RAS coordinates (default LPS).
         #[arg(long)]
         ras: bool,
+        /// Write each zone as one Plane markup per face instead of a ClosedCurve.
+        #[arg(long)]
+        zone_planes: bool,
     },
     /// Replace the plan's trajectories and zones with those of a Slicer Markups JSON file
     /// (matched by label) and write the updated plan.
@@ -136,7 +140,12 @@ pub fn plan_cmd(cmd: &PlanCmd) -> ExitCode {
         PlanCmd::Check(args) => check(args),
         PlanCmd::Propose(args) => propose(args),
         PlanCmd::Render(args) => render(args),
-        PlanCmd::ExportSlicer { plan, out, ras } => export(plan, out, *ras),
+        PlanCmd::ExportSlicer {
+            plan,
+            out,
+            ras,
+            zone_planes,
+        } => export(plan, out, *ras, *zone_planes),
         PlanCmd::ImportSlicer { plan, markups, out } => import(plan, markups, out),
     };
     match r {
@@ -148,14 +157,14 @@ pub fn plan_cmd(cmd: &PlanCmd) -> ExitCode {
     }
 }
 
-fn export(plan: &Path, out: &Path, ras: bool) -> Result<ExitCode, String> {
+fn export(plan: &Path, out: &Path, ras: bool, zone_planes: bool) -> Result<ExitCode, String> {
     let p = PlanFile::load(plan).map_err(|e| e.to_string())?;
     let cs = if ras {
         CoordinateSystem::Ras
     } else {
         CoordinateSystem::Lps
     };
-    let text = slicer::write_markups_json(&slicer::plan_to_markups(&p), cs);
+    let text = slicer::write_markups_json(&slicer::plan_to_markups_with(&p, zone_planes), cs);
     std::fs::write(out, text).map_err(|e| format!("{}: {e}", out.display()))?;
     println!("wrote {} ({} targets)", out.display(), p.targets.len());
     Ok(ExitCode::SUCCESS)

@@ -8,8 +8,15 @@
 //! control points are the entry (first) and the target (second), labelled `"<label> entry"` and
 //! `"<label> target"`, and a `ClosedCurve` markup through the zone's vertices, labelled
 //! `"<label> zone <i>"`. On import a target is matched by label; the zone is the convex hull of
-//! the zone markup's control points (a `ClosedCurve` or a `Fiducial` point list). `Plane` and the
-//! other markup types are refused with a message naming them.
+//! the zone markup's control points (a `ClosedCurve` or a `Fiducial` point list).
+//!
+//! Zones may also be exchanged as **planes** (the paper's "closed curves or planes"): one
+//! `Plane` markup per zone face (`planeType` `pointNormal`), its control point (the plane's
+//! point, on the face) labelled `"<label> zone face <i>"` and its `normal` the face's outward
+//! normal, in the markup's coordinate system (RAS normals are converted like points). On import
+//! all the face planes of a target, at least four, replace its zone (the intersection of their
+//! half-spaces, which must be bounded and non-empty). `--zone-planes` on export writes them.
+//! Other markup types are refused with a message naming them.
 
 use std::fmt::Write as _;
 
@@ -58,6 +65,8 @@ pub enum MarkupKind {
     ClosedCurve,
     /// An open curve.
     Curve,
+    /// A plane (point and normal).
+    Plane,
 }
 
 impl MarkupKind {
@@ -67,6 +76,7 @@ impl MarkupKind {
             MarkupKind::Line => "Line",
             MarkupKind::ClosedCurve => "ClosedCurve",
             MarkupKind::Curve => "Curve",
+            MarkupKind::Plane => "Plane",
         }
     }
 }
@@ -89,6 +99,8 @@ pub struct Markup {
     pub kind: MarkupKind,
     /// Control points, in file order, LPS.
     pub points: Vec<ControlPoint>,
+    /// A plane's unit normal (LPS); `None` for the other kinds.
+    pub normal: Option<[f64; 3]>,
 }
 
 /// Why a Slicer file cannot be used.
@@ -148,6 +160,7 @@ pub fn read_markups_json(text: &str, origin: &str) -> Result<Vec<Markup>, Slicer
             Some("Line") => MarkupKind::Line,
             Some("ClosedCurve") => MarkupKind::ClosedCurve,
             Some("Curve") => MarkupKind::Curve,
+            Some("Plane") => MarkupKind::Plane,
             Some(other) => {
                 return Err(fmt_err(
                     origin,
@@ -200,7 +213,41 @@ pub fn read_markups_json(text: &str, origin: &str) -> Result<Vec<Markup>, Slicer
                 format!("{here}: a Line has {} control points, not 2", points.len()),
             ));
         }
-        out.push(Markup { kind, points });
+        let normal = if kind == MarkupKind::Plane {
+            if points.len() != 1 {
+                return Err(fmt_err(
+                    origin,
+                    format!(
+                        "{here}: a zone-face Plane needs 1 control point (its point), not {}",
+                        points.len()
+                    ),
+                ));
+            }
+            if let Some(t) = mk.get("planeType").and_then(Value::as_str)
+                && !t.eq_ignore_ascii_case("pointNormal")
+            {
+                return Err(fmt_err(
+                    origin,
+                    format!("{here}: planeType {t:?} is not supported (use pointNormal)"),
+                ));
+            }
+            let n: Vec<f64> = mk
+                .get("normal")
+                .and_then(Value::as_array)
+                .map(|a| a.iter().filter_map(Value::as_f64).collect())
+                .unwrap_or_default();
+            let norm = n.iter().map(|x| x * x).sum::<f64>().sqrt();
+            if n.len() != 3 || !norm.is_finite() || norm < 1e-9 {
+                return Err(fmt_err(
+                    origin,
+                    format!("{here}: a Plane needs a non-zero \"normal\" of three numbers"),
+                ));
+            }
+            Some(cs.to_lps([n[0] / norm, n[1] / norm, n[2] / norm]))
+        } else {
+            None
+        };
+        out.push(Markup { kind, points, normal });
     }
     Ok(out)
 }
@@ -230,13 +277,18 @@ pub fn write_markups_json(markups: &[Markup], cs: CoordinateSystem) -> String {
                     })
                 })
                 .collect();
-            json!({
+            let mut v = json!({
                 "type": m.kind.name(),
                 "coordinateSystem": cs.name(),
                 "coordinateUnits": "mm",
                 "locked": false,
                 "controlPoints": cps,
-            })
+            });
+            if let (Some(n), Some(obj)) = (m.normal, v.as_object_mut()) {
+                obj.insert("planeType".into(), json!("pointNormal"));
+                obj.insert("normal".into(), json!(cs.to_lps(n)));
+            }
+            v
         })
         .collect();
     let doc = json!({ "@schema": MARKUPS_SCHEMA, "markups": list });
@@ -351,9 +403,16 @@ pub fn write_fcsv(points: &[ControlPoint], cs: CoordinateSystem) -> String {
     s
 }
 
-/// The plan's geometry as markups (see the module docs for the convention).
+/// The plan's geometry as markups (see the module docs for the convention), zones as closed
+/// curves.
 #[must_use]
 pub fn plan_to_markups(plan: &PlanFile) -> Vec<Markup> {
+    plan_to_markups_with(plan, false)
+}
+
+/// The plan's geometry as markups; with `zone_planes` each zone as one `Plane` per face.
+#[must_use]
+pub fn plan_to_markups_with(plan: &PlanFile, zone_planes: bool) -> Vec<Markup> {
     let mut out = Vec::new();
     for t in &plan.targets {
         let cp = |label: String, lps: [f64; 3]| ControlPoint {
@@ -367,7 +426,30 @@ pub fn plan_to_markups(plan: &PlanFile) -> Vec<Markup> {
                 cp(format!("{} entry", t.label), t.entry),
                 cp(format!("{} target", t.label), t.target),
             ],
+            normal: None,
         });
+        if zone_planes {
+            for (i, f) in t.zone.faces.iter().enumerate() {
+                // The plane's point: the face's vertices' mean (on the face).
+                let on: Vec<&[f64; 3]> = t
+                    .zone
+                    .vertices
+                    .iter()
+                    .filter(|v| f.signed_distance(v).abs() < 1e-6)
+                    .collect();
+                let c = if on.is_empty() {
+                    f.normal.map(|n| n * f.offset)
+                } else {
+                    [0, 1, 2].map(|a| on.iter().map(|v| v[a]).sum::<f64>() / on.len() as f64)
+                };
+                out.push(Markup {
+                    kind: MarkupKind::Plane,
+                    points: vec![cp(format!("{} zone face {i}", t.label), c)],
+                    normal: Some(f.normal),
+                });
+            }
+            continue;
+        }
         out.push(Markup {
             kind: MarkupKind::ClosedCurve,
             points: t
@@ -377,6 +459,7 @@ pub fn plan_to_markups(plan: &PlanFile) -> Vec<Markup> {
                 .enumerate()
                 .map(|(i, v)| cp(format!("{} zone {i}", t.label), *v))
                 .collect(),
+            normal: None,
         });
     }
     out
@@ -394,6 +477,8 @@ pub fn apply_markups(plan: &mut PlanFile, markups: &[Markup], origin: &str) -> R
         what,
     };
     let mut updated = Vec::new();
+    // Zone faces from Plane markups, per target label, in file order.
+    let mut planes: Vec<(String, Vec<crate::polytope::Face>)> = Vec::new();
     for (m, mk) in markups.iter().enumerate() {
         let first = mk.points.first().map(|p| p.label.as_str()).unwrap_or_default();
         match mk.kind {
@@ -433,9 +518,41 @@ pub fn apply_markups(plan: &mut PlanFile, markups: &[Markup], origin: &str) -> R
                     "markups[{m}]: an open Curve is neither a trajectory nor a zone"
                 )));
             }
+            MarkupKind::Plane => {
+                let label = first.rsplit_once(" zone face").map(|(l, _)| l).ok_or_else(|| {
+                    perr(format!(
+                        "markups[{m}]: plane point {first:?} is not \"<target> zone face <i>\""
+                    ))
+                })?;
+                let (n, p) = (mk.normal.unwrap_or([0.0, 0.0, 1.0]), mk.points[0].lps);
+                let face = crate::polytope::Face {
+                    normal: n,
+                    offset: (0..3).map(|a| n[a] * p[a]).sum(),
+                };
+                match planes.iter_mut().find(|(l, _)| l == label) {
+                    Some((_, f)) => f.push(face),
+                    None => planes.push((label.to_string(), vec![face])),
+                }
+            }
         }
     }
+    for (label, faces) in planes {
+        let vertices =
+            crate::polytope::vertices(&faces).map_err(|e| perr(format!("target {label:?}: zone planes: {e}")))?;
+        let t = plan
+            .targets
+            .iter_mut()
+            .find(|t| t.label == label)
+            .ok_or_else(|| perr(format!("zone planes: no target {label:?} in the plan")))?;
+        t.zone = Zone { faces, vertices };
+        updated.push(label);
+    }
     plan.validate().map_err(perr)?;
-    updated.dedup();
+    let mut seen: Vec<String> = Vec::new();
+    updated.retain(|l| {
+        let new = !seen.contains(l);
+        seen.push(l.clone());
+        new
+    });
     Ok(updated)
 }

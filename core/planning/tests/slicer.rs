@@ -124,3 +124,61 @@ fn bad_slicer_input_is_refused_with_the_problem() {
     let e = apply_markups(&mut plan, &m, "lps").unwrap_err().to_string();
     assert!(e.contains("L5/S1 left"), "{e}");
 }
+
+#[test]
+fn zones_as_planes_round_trip_in_lps_and_ras() {
+    let plan = common::plan();
+    let markups = foramen_planning::slicer::plan_to_markups_with(&plan, true);
+    // Per target: one Line and one Plane per zone face (a box: 6).
+    assert_eq!(markups.len(), 2 * (1 + 6));
+    assert!(
+        markups
+            .iter()
+            .filter(|m| m.kind == MarkupKind::Plane)
+            .all(|m| m.normal.is_some())
+    );
+    for cs in [CoordinateSystem::Lps, CoordinateSystem::Ras] {
+        let text = write_markups_json(&markups, cs);
+        assert!(text.contains("\"planeType\": \"pointNormal\""));
+        let mut back = common::plan();
+        for t in &mut back.targets {
+            t.zone = common::box_zone([1.0, 2.0, 3.0], 1.0);
+        }
+        let updated = apply_markups(&mut back, &read_markups_json(&text, "planes").unwrap(), "planes").unwrap();
+        assert_eq!(updated, vec!["L1/L2 left".to_string(), "L1/L2 right".to_string()]);
+        for (a, b) in plan.targets.iter().zip(&back.targets) {
+            assert!(foramen_planning::polytope::same_vertex_set(
+                &a.zone.vertices,
+                &b.zone.vertices,
+                1e-9
+            ));
+            assert!((a.zone.signed_depth(&a.target) - b.zone.signed_depth(&a.target)).abs() < 1e-9);
+        }
+    }
+}
+
+#[test]
+fn bad_zone_planes_are_refused_by_name() {
+    let plane = |normal: &str, extra: &str| {
+        format!(
+            r#"{{"markups":[{{"type":"Plane","coordinateSystem":"LPS",{extra}"normal":{normal},
+              "controlPoints":[{{"label":"L1/L2 left zone face 0","position":[24.0,10.5,-315.0]}}]}}]}}"#
+        )
+    };
+    let e = read_markups_json(&plane("[0,0,0]", ""), "p.mrk.json")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("p.mrk.json") && e.contains("markups[0]") && e.contains("normal"),
+        "{e}"
+    );
+    let e = read_markups_json(&plane("[0,0,1]", r#""planeType":"threePoints","#), "p")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("threePoints"), "{e}");
+    // One face does not bound a zone.
+    let m = read_markups_json(&plane("[0,0,1]", ""), "p").unwrap();
+    let mut p = common::plan();
+    let e = apply_markups(&mut p, &m, "p").unwrap_err().to_string();
+    assert!(e.contains("L1/L2 left") && e.contains("zone planes"), "{e}");
+}
