@@ -380,13 +380,13 @@ fn propose(a: &ProposeArgs) -> Result<ExitCode, String> {
     };
     let (plan, props) = propose_plan(&labels, &ct, request, &cfg).map_err(|e| e.to_string())?;
     println!(
-        "{:<14} {:>26} {:>26} {:>6} {:>6} {:>8} {:>8} {:>7}",
-        "target", "target (LPS mm)", "entry (LPS mm)", "θ°", "tilt°", "room mm", "clear mm", "path mm"
+        "{:<14} {:>26} {:>26} {:>6} {:>6} {:>8} {:>8} {:>7} {:>8}",
+        "target", "target (LPS mm)", "entry (LPS mm)", "θ°", "tilt°", "room mm", "clear mm", "path mm", "widen mm"
     );
     for (t, p) in plan.targets.iter().zip(&props) {
         let f = |v: [f64; 3]| format!("{:.1}, {:.1}, {:.1}", v[0], v[1], v[2]);
         println!(
-            "{:<14} {:>26} {:>26} {:>6.0} {:>6.0} {:>8.2} {:>8.2} {:>7.1}",
+            "{:<14} {:>26} {:>26} {:>6.0} {:>6.0} {:>8.2} {:>8.2} {:>7.1} {:>8.0}",
             t.label,
             f(t.target),
             f(t.entry),
@@ -394,7 +394,8 @@ fn propose(a: &ProposeArgs) -> Result<ExitCode, String> {
             p.tilt_deg,
             p.room_mm,
             p.clearance_mm,
-            t.line().length()
+            t.line().length(),
+            p.widened_mm
         );
     }
     plan.save(&a.out).map_err(|e| e.to_string())?;

@@ -151,6 +151,8 @@ pub struct Proposal {
     pub room_mm: f64,
     /// Path clearance (mm, as `plan check`).
     pub clearance_mm: f64,
+    /// How far the zone's lateral side was moved out (mm; see the module docs).
+    pub widened_mm: f64,
     /// The landmarks.
     pub landmarks: Landmarks,
 }
@@ -267,6 +269,7 @@ pub fn propose_target(
         tilt_deg: t.tilt_deg,
         room_mm: t.room_mm,
         clearance_mm: t.clearance_mm,
+        widened_mm: site.widened_mm,
         landmarks: site.landmarks,
     })
 }
