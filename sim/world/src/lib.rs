@@ -12,6 +12,10 @@
 //! [`RegistrationSource::Pipeline`] ([`Scenario::with_pipeline`]) runs the real intra-operative
 //! 2D/3D registration ([`pipeline`]) on X-rays the simulated C-arm ([`carm`]) renders of the
 //! example CT and the injector model, from an input that holds no ground truth.
+//!
+//! Devices: the simulated UR-10, tracker, injector and C-arm ([`SimDevices`]) implement the
+//! device traits of [`foramen_drivers`]; the scenario loop reaches them only through those
+//! traits, with the configured [`Fault`]s injected by a wrapper over the traits ([`Faulty`]).
 #![forbid(unsafe_code)]
 
 pub mod calibration;
@@ -20,6 +24,7 @@ pub mod pipeline;
 pub mod world;
 
 pub use world::{
-    Fault, Input, ObjectError, Observations, OperatingRoom, OrSettings, RegistrationReport, RegistrationSource,
-    RunOutcome, Scenario, ScenarioConfig, StepSink, TargetOutcome, TrueChain, true_chain,
+    ExpectedEnd, Fault, FaultRecord, FaultScenario, FaultState, Faulty, Input, ObjectError, Observations,
+    OperatingRoom, OrSettings, RegistrationReport, RegistrationSource, RunOutcome, Scenario, ScenarioConfig,
+    SimDevices, StepSink, TargetOutcome, TrueChain, true_chain,
 };

@@ -2,22 +2,27 @@
 
 use foramen_controller::config::{Calibration, ControllerConfig, Plan, PlanTarget, Side};
 use foramen_controller::event::{
-    Event, ImageArrived, InjectorState, Operator, RegisteredObject, RegistrationMetrics, RegistrationResult, RobotMode,
-    RobotState, TrackerSample,
+    Event, InjectorState, Operator, RegisteredObject, RegistrationMetrics, RegistrationResult, RobotMode, RobotState,
+    TrackerSample,
 };
 use foramen_controller::kinematics::{DhParams, Kinematics, RobotModel};
 use foramen_controller::output::{Command, Decision, Hazard, Trace};
 use foramen_controller::{Controller, PhaseKind};
+use foramen_drivers::{Carm, DeviceError, ImageRequest, Injector, Robot, Tracker as _};
 use foramen_geometry::{
-    ConvexZone, Ct, Device, DeviceMarker, Flange, Line, NeedleTip, PatientRef, Point, Pose, RawPose, RobotBase, Tracker,
+    ConvexZone, Ct, Device, DeviceMarker, Flange, Line, NeedleTip, PatientRef, Point, Pose, RobotBase, Tracker,
 };
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
 
+mod devices;
+mod faults;
 mod or;
 
+pub use devices::SimDevices;
+pub use faults::{FaultRecord, FaultState, Faulty};
 pub use or::{ObjectError, Observations, OperatingRoom, OrSettings, RegistrationReport};
 
 const MS: u64 = 1_000_000;
@@ -36,7 +41,9 @@ pub enum RegistrationSource {
     Pipeline,
 }
 
-/// A fault injected into the simulated OR.
+/// A fault injected into the simulated OR. Each fires once: the depth-triggered ones when the
+/// true tip first reaches `at_depth_mm` past the skin entry during an insertion (the first
+/// insertion, in practice), measured against ground truth.
 #[derive(Copy, Clone, Debug, PartialEq)]
 pub enum Fault {
     /// The device marker is occluded for `duration_ns` once the true tip is `at_depth_mm` past
@@ -47,6 +54,298 @@ pub enum Fault {
         /// How long it lasts (ns).
         duration_ns: u64,
     },
+    /// The patient (and the reference marker fixed to it) moves by `offset_mm` (robot base
+    /// frame) at `at_depth_mm`, after the registration was verified.
+    PatientMotion {
+        /// Depth at which the patient moves (mm).
+        at_depth_mm: f64,
+        /// The rigid shift (mm, robot base frame).
+        offset_mm: [f64; 3],
+    },
+    /// The load cell reads `force_n` for `duration_ns` from `at_depth_mm`.
+    ForceSpike {
+        /// Depth at which the spike starts (mm).
+        at_depth_mm: f64,
+        /// The force read (N).
+        force_n: f64,
+        /// How long it lasts (ns).
+        duration_ns: u64,
+    },
+    /// The e-stop button (in the robot's e-stop chain) is pressed at `at_depth_mm` and released
+    /// `release_after_ns` later: the robot brakes and reports an emergency stop meanwhile.
+    EStop {
+        /// Depth at which it is pressed (mm).
+        at_depth_mm: f64,
+        /// When it is released (ns after it was pressed).
+        release_after_ns: u64,
+    },
+    /// The robot's own safety system makes a protective stop for `duration_ns` from
+    /// `at_depth_mm` (it brakes, reports the stop and ignores commands, then is re-enabled).
+    ProtectiveStop {
+        /// Depth at which it stops (mm).
+        at_depth_mm: f64,
+        /// How long until it is re-enabled (ns).
+        duration_ns: u64,
+    },
+    /// The C-arm takes the `nth_request`-th image request (0-based) but its image never
+    /// arrives.
+    LostImage {
+        /// Which request (0-based, in order of the controller's requests).
+        nth_request: u32,
+    },
+    /// The robot's state stream freezes for `duration_ns` from `at_depth_mm`: it repeats its
+    /// last report (timestamp and all) while the robot goes on executing its last command
+    /// until that command's hold time ends.
+    StaleRobot {
+        /// Depth at which it freezes (mm).
+        at_depth_mm: f64,
+        /// How long (ns).
+        duration_ns: u64,
+    },
+}
+
+impl Fault {
+    /// The depth into an insertion that triggers it (mm), for the depth-triggered faults.
+    #[must_use]
+    pub fn at_depth_mm(&self) -> Option<f64> {
+        match *self {
+            Fault::TrackerDropout { at_depth_mm, .. }
+            | Fault::PatientMotion { at_depth_mm, .. }
+            | Fault::ForceSpike { at_depth_mm, .. }
+            | Fault::EStop { at_depth_mm, .. }
+            | Fault::ProtectiveStop { at_depth_mm, .. }
+            | Fault::StaleRobot { at_depth_mm, .. } => Some(at_depth_mm),
+            Fault::LostImage { .. } => None,
+        }
+    }
+
+    /// How long its effect lasts (ns), for the faults with a duration.
+    #[must_use]
+    pub fn duration_ns(&self) -> Option<u64> {
+        match *self {
+            Fault::TrackerDropout { duration_ns, .. }
+            | Fault::ForceSpike { duration_ns, .. }
+            | Fault::ProtectiveStop { duration_ns, .. }
+            | Fault::StaleRobot { duration_ns, .. } => Some(duration_ns),
+            Fault::EStop { release_after_ns, .. } => Some(release_after_ns),
+            Fault::PatientMotion { .. } | Fault::LostImage { .. } => None,
+        }
+    }
+
+    /// What is injected, in words (for the report).
+    #[must_use]
+    pub fn describe(&self) -> String {
+        let ms = |ns: u64| ns as f64 * 1e-6;
+        match *self {
+            Fault::TrackerDropout {
+                at_depth_mm,
+                duration_ns,
+            } => format!(
+                "device marker occluded for {:.0} ms at {at_depth_mm} mm",
+                ms(duration_ns)
+            ),
+            Fault::PatientMotion { at_depth_mm, offset_mm } => format!(
+                "patient moved by ({:.1}, {:.1}, {:.1}) mm at {at_depth_mm} mm",
+                offset_mm[0], offset_mm[1], offset_mm[2]
+            ),
+            Fault::ForceSpike {
+                at_depth_mm,
+                force_n,
+                duration_ns,
+            } => format!(
+                "load cell reads {force_n} N for {:.0} ms at {at_depth_mm} mm",
+                ms(duration_ns)
+            ),
+            Fault::EStop {
+                at_depth_mm,
+                release_after_ns,
+            } => format!(
+                "e-stop pressed at {at_depth_mm} mm, released after {:.0} ms",
+                ms(release_after_ns)
+            ),
+            Fault::ProtectiveStop {
+                at_depth_mm,
+                duration_ns,
+            } => format!(
+                "robot protective stop at {at_depth_mm} mm, re-enabled after {:.0} ms",
+                ms(duration_ns)
+            ),
+            Fault::LostImage { nth_request } => format!("image of request #{nth_request} (0-based) lost"),
+            Fault::StaleRobot {
+                at_depth_mm,
+                duration_ns,
+            } => format!(
+                "robot state stream frozen for {:.0} ms at {at_depth_mm} mm",
+                ms(duration_ns)
+            ),
+        }
+    }
+}
+
+/// The documented fault scenarios of `foramen simulate --fault NAME` (the table in
+/// docs/simulation.md): what each injects, and when.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub enum FaultScenario {
+    /// The device marker is occluded for 1 s, 10 mm into the first insertion.
+    TrackerDropout,
+    /// The patient moves by (2, 2, 0) mm (2.8 mm) 10 mm into the first insertion.
+    PatientMotion,
+    /// The registration result fails verification (device pose off by 5 mm).
+    BadRegistration,
+    /// The load cell reads 25 N for 50 ms, 10 mm into the first insertion.
+    ForceSpike,
+    /// The e-stop is pressed 10 mm into the first insertion and released 3 s later.
+    EStop,
+    /// The robot makes a protective stop 10 mm into the first insertion, re-enabled after 1 s.
+    ProtectiveStop,
+    /// The second image (the device at configuration 0 in view 0) never arrives.
+    LostImage,
+    /// The robot's state stream freezes for 200 ms, 10 mm into the first insertion.
+    StaleRobot,
+}
+
+impl FaultScenario {
+    /// Every scenario, in the table's order.
+    pub const ALL: [FaultScenario; 8] = [
+        FaultScenario::TrackerDropout,
+        FaultScenario::PatientMotion,
+        FaultScenario::BadRegistration,
+        FaultScenario::ForceSpike,
+        FaultScenario::EStop,
+        FaultScenario::ProtectiveStop,
+        FaultScenario::LostImage,
+        FaultScenario::StaleRobot,
+    ];
+
+    /// Its `--fault` name.
+    #[must_use]
+    pub fn name(self) -> &'static str {
+        match self {
+            FaultScenario::TrackerDropout => "tracker-dropout",
+            FaultScenario::PatientMotion => "patient-motion",
+            FaultScenario::BadRegistration => "bad-registration",
+            FaultScenario::ForceSpike => "force-spike",
+            FaultScenario::EStop => "e-stop",
+            FaultScenario::ProtectiveStop => "protective-stop",
+            FaultScenario::LostImage => "lost-image",
+            FaultScenario::StaleRobot => "stale-robot",
+        }
+    }
+
+    /// Adds the scenario's fault to `cfg` (the fault is then part of the configuration that
+    /// the procedure log records).
+    pub fn apply(self, cfg: &mut ScenarioConfig) {
+        const AT: f64 = 10.0;
+        let fault = match self {
+            FaultScenario::TrackerDropout => Fault::TrackerDropout {
+                at_depth_mm: AT,
+                duration_ns: S,
+            },
+            FaultScenario::PatientMotion => Fault::PatientMotion {
+                at_depth_mm: AT,
+                offset_mm: [2.0, 2.0, 0.0],
+            },
+            FaultScenario::BadRegistration => {
+                cfg.registration = RegistrationSource::Mislabelled;
+                return;
+            }
+            FaultScenario::ForceSpike => Fault::ForceSpike {
+                at_depth_mm: AT,
+                force_n: 25.0,
+                duration_ns: 50 * MS,
+            },
+            FaultScenario::EStop => Fault::EStop {
+                at_depth_mm: AT,
+                release_after_ns: 3 * S,
+            },
+            FaultScenario::ProtectiveStop => Fault::ProtectiveStop {
+                at_depth_mm: AT,
+                duration_ns: S,
+            },
+            FaultScenario::LostImage => Fault::LostImage { nth_request: 1 },
+            FaultScenario::StaleRobot => Fault::StaleRobot {
+                at_depth_mm: AT,
+                duration_ns: 200 * MS,
+            },
+        };
+        cfg.faults.push(fault);
+    }
+}
+
+/// How a procedure is expected to end (the documented outcome of a fault scenario).
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub struct ExpectedEnd {
+    /// The final phase.
+    pub phase: PhaseKind,
+    /// For [`PhaseKind::Done`]: whether it ended by abort (a retract after a SafeStop).
+    pub aborted: bool,
+    /// Targets left without an insertion in a procedure that reaches Done unaborted (an
+    /// aborted or held procedure completes none here: every fault strikes in the first
+    /// insertion).
+    pub skipped_targets: usize,
+}
+
+impl ExpectedEnd {
+    /// Whether `o` ended this way, for a plan of `targets` targets.
+    #[must_use]
+    pub fn matches(&self, o: &RunOutcome, targets: usize) -> bool {
+        o.final_phase == self.phase && o.aborted == self.aborted && o.targets.len() == self.completed(targets)
+    }
+
+    /// Insertions completed, for a plan of `targets` targets.
+    #[must_use]
+    pub fn completed(&self, targets: usize) -> usize {
+        if self.phase == PhaseKind::Done && !self.aborted {
+            targets.saturating_sub(self.skipped_targets)
+        } else {
+            0
+        }
+    }
+
+    /// In words.
+    #[must_use]
+    pub fn describe(&self, targets: usize) -> String {
+        let n = self.completed(targets);
+        match (self.phase, self.aborted) {
+            (PhaseKind::Done, true) => format!("Done (aborted), {n} of {targets} targets"),
+            (p, _) => format!("{p:?}, {n} of {targets} targets"),
+        }
+    }
+}
+
+impl ScenarioConfig {
+    /// The documented end of this scenario (docs/simulation.md, the fault table), given the
+    /// scripted operator of [`Scenario::run`]: Done with every target when nothing is injected
+    /// or the fault is transient (tracker dropout, protective stop, lost image, stale robot
+    /// state: the guard holds, the operator resumes once the data is back); Done without the
+    /// first target after patient motion or a force spike in tissue (the guard holds, the
+    /// operator retracts that needle along its axis; the procedure goes on, re-registering
+    /// after patient motion); Done (aborted) after an e-stop (SafeStop, then a retract); Hold
+    /// after a registration that fails verification (no motion toward the patient; a person
+    /// must re-check the views).
+    #[must_use]
+    pub fn expected_end(&self) -> ExpectedEnd {
+        let mut e = ExpectedEnd {
+            phase: PhaseKind::Done,
+            aborted: false,
+            skipped_targets: 0,
+        };
+        if self.registration == RegistrationSource::Mislabelled {
+            e.phase = PhaseKind::Hold;
+            return e;
+        }
+        for f in &self.faults {
+            match f {
+                Fault::PatientMotion { .. } | Fault::ForceSpike { .. } => e.skipped_targets += 1,
+                Fault::EStop { .. } => e.aborted = true,
+                Fault::TrackerDropout { .. }
+                | Fault::ProtectiveStop { .. }
+                | Fault::LostImage { .. }
+                | Fault::StaleRobot { .. } => {}
+            }
+        }
+        e
+    }
 }
 
 /// Parameters of one simulated procedure.
@@ -144,41 +443,39 @@ pub struct RunOutcome {
     /// With [`RegistrationSource::Pipeline`]: the last registration measured against the
     /// truth (computed in the world, never fed back).
     pub registration: Option<RegistrationReport>,
+    /// Whether the final Done followed an abort (a retract after a SafeStop).
+    pub aborted: bool,
+    /// Every injected fault that fired: when, and what was injected.
+    pub faults: Vec<FaultRecord>,
+    /// What the scripted operator did (time, input).
+    pub operator: Vec<(u64, Operator)>,
 }
 
-/// An input the loop will feed, with its arrival time.
+/// A host-side input the loop will feed (the registration worker's answer, the operator's
+/// confirmation), with its arrival time.
 #[derive(Clone, Debug)]
 enum Pending {
-    Image(ImageArrived),
     Registration(Box<RegistrationResult>),
     Operator(Operator),
-    Detached,
 }
 
-/// One simulated procedure: world, devices, operator and controller.
+/// One simulated procedure: world, devices, operator and controller. The loop ([`Scenario::run`])
+/// is the runtime: it owns the clock, reaches the devices only through the device traits of
+/// [`foramen_drivers`] (with the configured faults injected by [`Faulty`]), feeds their readings
+/// to the controller and carries out its commands.
 pub struct Scenario {
     cfg: ScenarioConfig,
-    rng: StdRng,
     /// The controller under test.
     pub controller: Controller,
     plan: Plan,
-    true_kin: Kinematics,
-    q: [f64; 6],
-    qd_cmd: [f64; 6],
-    cmd_until: u64,
-    flange_from_tip: Pose<Flange, NeedleTip>,
-    flange_from_marker: Pose<Flange, DeviceMarker>,
-    marker_from_device: Pose<DeviceMarker, Device>,
-    rb_from_tracker: Pose<RobotBase, Tracker>,
-    rb_from_sf: Pose<RobotBase, PatientRef>,
-    sf_from_ct: Pose<PatientRef, Ct>,
-    needle_attached: bool,
+    /// The simulated devices and the truth they share; the loop reaches them only through the
+    /// device traits (wrapped by [`Faulty`]).
+    dev: SimDevices,
+    faults: FaultState,
     pending: Vec<(u64, Pending)>,
-    frame: u32,
-    occluded_until: Option<u64>,
-    dropout_done: bool,
-    image_id: u32,
     last_visible_ns: u64,
+    /// Device errors (time, device, message); the simulated devices raise none.
+    pub device_errors: Vec<(u64, &'static str, String)>,
     /// Every input fed to the controller, in order, with its time (the procedure log).
     pub inputs: Vec<(u64, Input)>,
     /// Every command the controller produced, in order.
@@ -187,8 +484,6 @@ pub struct Scenario {
     pub traces: Vec<Trace>,
     /// Receives every step as it happens (the procedure recorder, on the live path).
     pub sink: Option<Box<dyn StepSink>>,
-    /// The simulated OR of [`RegistrationSource::Pipeline`] (C-arm, anatomy, truth).
-    or: Option<Box<OperatingRoom>>,
 }
 
 /// Observer of every controller step: the procedure recorder implements it. `input` is called
@@ -347,33 +642,36 @@ impl Scenario {
         config.calibration = cfg.calibration.clone().unwrap_or_else(|| true_chain().calibration());
         let q0 = config.acquisition.configs[0];
         let _ = rng.random::<u64>();
-        Self {
-            controller: Controller::new(config),
-            cfg,
+        let dev = SimDevices::new(devices::DeviceSetup {
             rng,
-            plan,
             true_kin,
             q: q0,
-            qd_cmd: [0.0; 6],
-            cmd_until: 0,
+            period: config.motion.control_period_ns,
             flange_from_tip,
             flange_from_marker,
             marker_from_device,
             rb_from_tracker,
             rb_from_sf,
             sf_from_ct,
-            needle_attached: true,
+            tracker_noise_mm: cfg.tracker_noise_mm,
+            tracker_rot_noise_rad: cfg.tracker_rot_noise_rad,
+            tracker_rate_hz: cfg.tracker_rate_hz,
+            tracker_latency_ns: cfg.tracker_latency_ns,
+            render: cfg.registration == RegistrationSource::Pipeline,
+        });
+        Self {
+            controller: Controller::new(config),
+            faults: FaultState::new(&cfg.faults),
+            cfg,
+            plan,
+            dev,
             pending: Vec::new(),
-            frame: 0,
-            occluded_until: None,
-            dropout_done: false,
-            image_id: 100,
             last_visible_ns: 0,
+            device_errors: Vec::new(),
             inputs: Vec::new(),
             commands: Vec::new(),
             traces: Vec::new(),
             sink: None,
-            or: None,
         }
     }
 
@@ -391,7 +689,7 @@ impl Scenario {
     /// The true tip pose in the patient reference frame (ground truth).
     #[must_use]
     pub fn true_tip_sf(&self) -> Pose<PatientRef, NeedleTip> {
-        self.rb_from_sf.inverse() * self.true_kin.forward(&self.q) * self.flange_from_tip
+        self.dev.true_tip_sf()
     }
 
     /// The plan's line of target `t` in `SF` (truth).
@@ -402,6 +700,22 @@ impl Scenario {
         Line {
             entry: sf_from_ct * l.entry,
             target: sf_from_ct * l.target,
+        }
+    }
+
+    /// The simulated devices with the configured faults injected: the only way the loop
+    /// reaches a device.
+    fn devices(&mut self) -> Faulty<'_, SimDevices> {
+        Faulty {
+            inner: &mut self.dev,
+            state: &mut self.faults,
+        }
+    }
+
+    /// Notes a device error (a simulated device raises none; a real one's would show here).
+    fn device_error<E: DeviceError>(&mut self, now: u64, device: &'static str, r: Result<(), E>) {
+        if let Err(e) = r {
+            self.device_errors.push((now, device, format!("{e} ({:?})", e.kind())));
         }
     }
 
@@ -432,34 +746,35 @@ impl Scenario {
         self.inputs.push((now, input));
     }
 
+    /// Carries out one command through the device traits (the registration request goes to
+    /// the registration worker, on the host).
     fn execute(&mut self, now: u64, c: &Command) {
         match c {
             Command::JointVelocity { qd, .. } => {
-                self.qd_cmd = *qd;
-                // speedj with a two-cycle timeout: the robot stops if the host goes quiet.
-                self.cmd_until = now + 2 * self.period();
+                // speedj with a two-cycle hold: the robot stops if the host goes quiet.
+                let hold = 2 * self.period();
+                let r = self.devices().command_joint_velocity(now, qd, hold);
+                self.device_error(now, "robot", r);
             }
             Command::Stop { .. } => {
-                self.qd_cmd = [0.0; 6];
-                self.cmd_until = now;
+                let r = Robot::stop(&mut self.devices(), now);
+                self.device_error(now, "robot", r);
             }
             Command::PositionCarm { view } => {
-                self.or_position(*view);
+                let r = self.devices().position(now, *view);
+                self.device_error(now, "C-arm", r);
+                // The operator confirms the C-arm in position.
                 self.pending
                     .push((now + 2 * S, Pending::Operator(Operator::ConfirmView(*view))));
             }
             Command::AcquireImage { request_id, view, kind } => {
-                self.image_id += 1;
-                let img = ImageArrived {
+                let request = ImageRequest {
                     request_id: *request_id,
-                    image_id: self.image_id,
                     view: *view,
                     kind: *kind,
                 };
-                if self.cfg.registration == RegistrationSource::Pipeline {
-                    self.or_acquire(self.image_id, *kind);
-                }
-                self.pending.push((now + 400 * MS, Pending::Image(img)));
+                let r = self.devices().request_image(now, &request);
+                self.device_error(now, "C-arm", r);
             }
             Command::RequestRegistration {
                 request_id,
@@ -476,7 +791,8 @@ impl Scenario {
                 }
             }
             Command::DetachNeedle => {
-                self.pending.push((now + 300 * MS, Pending::Detached));
+                let r = self.devices().release_needle(now);
+                self.device_error(now, "injector", r);
             }
             Command::Alarm { .. } => {}
         }
@@ -487,16 +803,17 @@ impl Scenario {
         let mut objects = heapless::Vec::new();
         let _ = objects.push(RegisteredObject {
             vertebra: 0,
-            sf_from_ct: self.sf_from_ct.to_raw(),
+            sf_from_ct: self.dev.sf_from_ct.to_raw(),
             intervertebral_mm: 0.0,
             intervertebral_rad: 0.0,
         });
         // The device's true pose (a registration sees the device, not the calibration).
-        let marker_from_device = self.marker_from_device;
+        let marker_from_device = self.dev.marker_from_device;
         let mut device_in_sf = heapless::Vec::new();
         let configs = self.controller.config().acquisition.configs.clone();
         for q in &configs {
-            let sf_from_marker = self.rb_from_sf.inverse() * self.true_kin.forward(q) * self.flange_from_marker;
+            let sf_from_marker =
+                self.dev.rb_from_sf.inverse() * self.dev.true_kin.forward(q) * self.dev.flange_from_marker;
             let mut p = sf_from_marker * marker_from_device;
             if self.cfg.registration == RegistrationSource::Mislabelled {
                 p = Pose::from_parts(p.translation() + Vector3::new(5.0, 0.0, 0.0), p.rotation());
@@ -521,50 +838,50 @@ impl Scenario {
     }
 
     /// Advances the true robot by one control period with the last commanded velocity (zero
-    /// once the `speedj` timeout of two periods has passed) and returns its state report.
+    /// once the `speedj` timeout of two periods has passed) and returns its state report
+    /// (the simulated robot's physics, without its schedule or injected faults; for test
+    /// drivers that run their own schedule).
     pub fn robot_tick(&mut self, now: u64) -> RobotState {
-        let dt = self.period() as f64 * 1e-9;
-        let qd = if now <= self.cmd_until { self.qd_cmd } else { [0.0; 6] };
-        for (q, v) in self.q.iter_mut().zip(qd) {
-            *q += v * dt;
-        }
-        RobotState {
-            time_ns: now,
-            q: self.q,
-            qd,
-            mode: RobotMode::Normal,
-        }
+        self.dev.tick(now)
     }
 
     /// Moves the patient (and its reference marker) by `offset` mm in the robot base frame.
     pub fn move_patient(&mut self, offset: Vector3<f64>) {
-        self.rb_from_sf = Pose::from_parts(self.rb_from_sf.translation() + offset, self.rb_from_sf.rotation());
+        self.dev.move_patient(offset);
     }
 
     /// Occludes the device marker until `until_ns` (measurement time).
     pub fn occlude_until(&mut self, until_ns: u64) {
-        self.occluded_until = Some(until_ns);
+        self.dev.occluded_until = Some(until_ns);
     }
 
     /// Whether the needle is still held by the injector (the simulated injector's state).
     #[must_use]
     pub fn needle_attached(&self) -> bool {
-        self.needle_attached
+        self.dev.needle_attached()
     }
 
-    /// The injector's reading now (force from the true depth along the active line).
+    /// The true line of the tissue the needle is in: the controller's active target (the
+    /// simulated tissue lies along the planned lines).
+    fn update_active_line(&mut self) {
+        self.dev.active_line = self
+            .controller
+            .active_geometry()
+            .map(|(t, _)| self.true_line(usize::from(t)));
+    }
+
+    /// The injector's reading now (force from the true depth along the active line; the
+    /// simulated injector's physics, without its schedule or injected faults).
     pub fn injector_state(&mut self, now: u64) -> InjectorState {
-        let force = self.injector_force();
-        InjectorState {
-            time_ns: now,
-            force_n: force,
-            needle_attached: self.needle_attached,
-        }
+        self.update_active_line();
+        self.dev.reading(now)
     }
 
-    /// Delivers every scripted device answer (images, registration, operator confirmations,
-    /// needle release) that is due at or before `now`, in order; returns how many.
+    /// Delivers every device answer (images, needle release) and host input (registration
+    /// result, operator confirmation) due at or before `now`, in order of their times; returns
+    /// how many.
     pub fn deliver_due(&mut self, now: u64) -> usize {
+        let mut n = usize::from(self.dev.apply_due_release(now));
         let mut due: Vec<(u64, Pending)> = Vec::new();
         self.pending.retain(|(t, p)| {
             if *t <= now {
@@ -575,27 +892,44 @@ impl Scenario {
             }
         });
         due.sort_by_key(|(t, _)| *t);
-        let n = due.len();
+        let mut images = Vec::new();
+        loop {
+            match self.devices().poll_image(now) {
+                Ok(Some(img)) => images.push(img),
+                Ok(None) => break,
+                Err(e) => {
+                    self.device_error(now, "C-arm", Err(e));
+                    break;
+                }
+            }
+        }
+        n += due.len() + images.len();
+        // Images first (the C-arm answered before the host at the same instant).
+        for img in images {
+            self.feed(now, Input::Event(Event::Image(img.arrived)));
+        }
         for (_, p) in due {
             match p {
-                Pending::Image(i) => self.feed(now, Input::Event(Event::Image(i))),
                 Pending::Registration(r) => self.feed(now, Input::Event(Event::Registration(*r))),
                 Pending::Operator(o) => self.feed(now, Input::Event(Event::Operator(o))),
-                Pending::Detached => self.needle_attached = false,
             }
         }
         n
     }
 
-    /// The time of the earliest scripted device answer, if any.
+    /// The time of the earliest device answer or host input due, if any.
     #[must_use]
     pub fn next_due(&self) -> Option<u64> {
-        self.pending.iter().map(|(t, _)| *t).min()
+        let host = self.pending.iter().map(|(t, _)| *t).min();
+        [host, self.dev.image_due(), self.dev.release_due()]
+            .into_iter()
+            .flatten()
+            .min()
     }
 
     /// Re-arms the injector with a fresh needle (after an insertion completed).
     pub fn reload_needle(&mut self) {
-        self.needle_attached = true;
+        self.dev.reload_needle();
     }
 
     /// The scenario's configuration.
@@ -611,49 +945,31 @@ impl Scenario {
     }
 
     /// A tracker frame measured at `measured_at` (noise from the seeded RNG; the device marker
-    /// is missing while occluded).
+    /// is missing while occluded; the simulated tracker's physics, without its schedule or
+    /// injected faults).
     pub fn tracker_sample(&mut self, measured_at: u64) -> TrackerSample {
-        self.frame += 1;
-        let sigma = self.cfg.tracker_noise_mm / 3f64.sqrt();
-        let n = Normal::new(0.0, sigma.max(1e-12)).expect("sigma");
-        let nr = Normal::new(0.0, self.cfg.tracker_rot_noise_rad.max(1e-12)).expect("sigma");
-        let tracker_from_rb = self.rb_from_tracker.inverse();
-        let marker_true = tracker_from_rb * self.true_kin.forward(&self.q) * self.flange_from_marker;
-        let patient_true = tracker_from_rb * self.rb_from_sf;
-        let noisy = |p_t: Vector3<f64>, r: UnitQuaternion<f64>, rng: &mut StdRng| {
-            let dp = Vector3::new(n.sample(rng), n.sample(rng), n.sample(rng));
-            let dr = UnitQuaternion::from_scaled_axis(Vector3::new(nr.sample(rng), nr.sample(rng), nr.sample(rng)));
-            (p_t + dp, dr * r)
-        };
-        let (mp, mr) = noisy(marker_true.translation(), marker_true.rotation(), &mut self.rng);
-        let (pp, pr) = noisy(patient_true.translation(), patient_true.rotation(), &mut self.rng);
-        let occluded = self.occluded_until.is_some_and(|t| measured_at < t);
-        if !occluded {
-            self.last_visible_ns = measured_at;
-        }
-        TrackerSample {
-            time_ns: measured_at,
-            frame: self.frame,
-            device_marker: if occluded {
-                None
-            } else {
-                Some(Pose::<Tracker, DeviceMarker>::from_parts(mp, mr).to_raw())
-            },
-            patient_marker: Some(RawPose::<Tracker, PatientRef>::new(
-                [pp.x, pp.y, pp.z],
-                [pr.w, pr.i, pr.j, pr.k],
-            )),
-        }
+        self.dev.measure(measured_at)
     }
 
-    /// Runs the procedure to Done, SafeStop, Fault or the time limit (or a Hold that nothing
-    /// resolves), and measures it against ground truth.
+    /// The scripted operator's input, recorded.
+    fn operate(&mut self, now: u64, o: Operator, log: &mut Vec<(u64, Operator)>) {
+        log.push((now, o));
+        self.feed(now, Input::Event(Event::Operator(o)));
+    }
+
+    /// Runs the procedure to Done, Fault or the time limit (or a Hold or SafeStop that the
+    /// scripted operator does not resolve), and measures it against ground truth.
+    ///
+    /// The scripted operator, 2 s into a Hold once every injected fault has been over for
+    /// 100 ms: resumes after stale data (H5: tracker, robot state, a lost image) and after a
+    /// robot protective stop or a pause (H8); resumes after patient motion (H6: re-acquisition,
+    /// when the needle is outside) or else retracts; retracts after a force stop (H7); leaves
+    /// any other hold (H1 registration, H2, H3, H4, H10) to a person, which ends the run. 2 s
+    /// into a SafeStop, once the robot is out of its e-stop, it retracts (ending the procedure,
+    /// aborted); if that is refused the run ends.
+    #[allow(clippy::too_many_lines)]
     pub fn run(&mut self) -> RunOutcome {
         let period = self.period();
-        let tracker_period = (1e9 / self.cfg.tracker_rate_hz) as u64;
-        let mut next_robot = 0u64;
-        let mut next_tracker_measure = 0u64;
-        let mut next_injector = 5 * MS;
         let mut now;
         let plan = self.plan.clone();
         self.feed(0, Input::Event(Event::LoadPlan(plan)));
@@ -664,40 +980,51 @@ impl Scenario {
         let mut moved_while_stale = false;
         let mut hold_since: Option<u64> = None;
         let mut dropout_started = None;
+        let mut operator_log = Vec::new();
+        let mut robot_normal = true;
         let wall_start = std::time::Instant::now();
         loop {
-            // The earliest of: robot tick, tracker arrival, injector tick, pending, timeout.
-            let tracker_arrival = next_tracker_measure + self.cfg.tracker_latency_ns;
-            let pending_t = self.pending.iter().map(|(t, _)| *t).min().unwrap_or(u64::MAX);
+            // The earliest of: robot report, tracker frame, injector reading, device answer or
+            // host input, controller timeout.
+            let robot_due = Robot::next_due(&self.devices()).unwrap_or(u64::MAX);
+            let tracker_due = foramen_drivers::Tracker::next_due(&self.devices()).unwrap_or(u64::MAX);
+            let injector_due = Injector::next_due(&self.devices()).unwrap_or(u64::MAX);
+            let image_due = Carm::next_due(&self.devices()).unwrap_or(u64::MAX);
+            let host_due = self.pending.iter().map(|(t, _)| *t).min().unwrap_or(u64::MAX);
+            let pending_t = image_due.min(host_due);
             let timeout = self.controller.poll_timeout().unwrap_or(u64::MAX);
-            now = next_robot
-                .min(tracker_arrival)
-                .min(next_injector)
-                .min(pending_t)
-                .min(timeout);
+            now = robot_due.min(tracker_due).min(injector_due).min(pending_t).min(timeout);
             if now > self.cfg.max_time_ns {
                 break;
             }
             if timeout == now {
                 self.feed(now, Input::Timeout);
             }
-            if next_robot == now {
+            if robot_due == now {
                 if let Some(pace) = self.cfg.pace {
                     let due = std::time::Duration::from_secs_f64(now as f64 * 1e-9 / pace.max(1e-6));
                     if let Some(wait) = due.checked_sub(wall_start.elapsed()) {
                         std::thread::sleep(wait);
                     }
                 }
-                let state = self.robot_tick(now);
-                let qd = state.qd;
-                let max_age = self.controller.config().guards.tracker_max_age_ns;
-                let stale =
-                    now.saturating_sub(self.last_visible_ns) > max_age + self.cfg.tracker_latency_ns + 3 * period;
-                if stale && self.last_visible_ns > 0 && qd.iter().any(|v| v.abs() > 0.0) {
-                    moved_while_stale = true;
+                let state = match Robot::poll_state(&mut self.devices(), now) {
+                    Ok(s) => s,
+                    Err(e) => {
+                        self.device_error(now, "robot", Err(e));
+                        None
+                    }
+                };
+                if let Some(state) = state {
+                    let qd = state.qd;
+                    robot_normal = state.mode == RobotMode::Normal;
+                    let max_age = self.controller.config().guards.tracker_max_age_ns;
+                    let stale =
+                        now.saturating_sub(self.last_visible_ns) > max_age + self.cfg.tracker_latency_ns + 3 * period;
+                    if stale && self.last_visible_ns > 0 && qd.iter().any(|v| v.abs() > 0.0) {
+                        moved_while_stale = true;
+                    }
+                    self.feed(now, Input::Event(Event::Robot(state)));
                 }
-                self.feed(now, Input::Event(Event::Robot(state)));
-                next_robot += period;
 
                 // Ground-truth bookkeeping.
                 let phase = self.controller.phase().kind();
@@ -721,51 +1048,84 @@ impl Scenario {
                         }
                     }
                     prev_tip = Some((now, tip, t));
-                    // Fault: tracker dropout at a depth.
-                    for f in self.cfg.faults.clone() {
-                        let Fault::TrackerDropout {
-                            at_depth_mm,
-                            duration_ns,
-                        } = f;
-                        if !self.dropout_done && phase == PhaseKind::Insert && depth >= at_depth_mm {
-                            self.dropout_done = true;
-                            self.occluded_until = Some(now + duration_ns);
-                            dropout_started = Some(now);
+                    // Faults triggered by the true depth of an insertion.
+                    if phase == PhaseKind::Insert {
+                        for f in self.faults.arm_at_depth(now, depth) {
+                            match f {
+                                Fault::TrackerDropout { .. } => dropout_started = Some(now),
+                                Fault::PatientMotion { offset_mm, .. } => {
+                                    self.dev
+                                        .move_patient(Vector3::new(offset_mm[0], offset_mm[1], offset_mm[2]));
+                                }
+                                Fault::EStop { .. } | Fault::ProtectiveStop { .. } => {
+                                    // The robot brakes at once.
+                                    let r = Robot::stop(&mut self.dev, now);
+                                    self.device_error(now, "robot", r);
+                                }
+                                Fault::ForceSpike { .. } | Fault::StaleRobot { .. } | Fault::LostImage { .. } => {}
+                            }
                         }
                     }
                 }
-                if phase == PhaseKind::Hold {
-                    let since = *hold_since.get_or_insert(now);
-                    // The scripted operator resumes a transient hold after 2 s once data is back.
-                    let data_ok = self.occluded_until.is_none_or(|t| now > t + 100 * MS);
-                    if now - since > 2 * S && data_ok {
-                        if let foramen_controller::Phase::Hold {
-                            reason: Hazard::H5Stale,
-                            ..
-                        } = self.controller.phase()
-                        {
-                            self.feed(now, Input::Event(Event::Operator(Operator::Resume)));
-                        } else {
-                            break;
+                let data_ok = self.dev.occluded_until.is_none_or(|t| now > t + 100 * MS)
+                    && self.faults.clear_since(now, 100 * MS);
+                match *self.controller.phase() {
+                    foramen_controller::Phase::Hold { reason, .. } => {
+                        let since = *hold_since.get_or_insert(now);
+                        // The scripted operator acts on a hold after 2 s once data is back.
+                        if now - since > 2 * S && data_ok {
+                            match reason {
+                                Hazard::H5Stale => self.operate(now, Operator::Resume, &mut operator_log),
+                                Hazard::H8EStop if robot_normal => {
+                                    self.operate(now, Operator::Resume, &mut operator_log);
+                                }
+                                Hazard::H6PatientMotion => {
+                                    self.operate(now, Operator::Resume, &mut operator_log);
+                                    if self.controller.phase().kind() == PhaseKind::Hold {
+                                        self.operate(now, Operator::Retract, &mut operator_log);
+                                    }
+                                }
+                                Hazard::H7Force => self.operate(now, Operator::Retract, &mut operator_log),
+                                _ => break,
+                            }
+                            hold_since = None;
                         }
-                        hold_since = None;
                     }
-                } else {
-                    hold_since = None;
+                    foramen_controller::Phase::SafeStop { .. } => {
+                        let since = *hold_since.get_or_insert(now);
+                        if now - since > 2 * S && data_ok && robot_normal {
+                            self.operate(now, Operator::Retract, &mut operator_log);
+                            if self.controller.phase().kind() == PhaseKind::SafeStop {
+                                break;
+                            }
+                            hold_since = None;
+                        }
+                    }
+                    _ => hold_since = None,
                 }
-                if matches!(phase, PhaseKind::Done | PhaseKind::SafeStop | PhaseKind::Fault) {
+                if matches!(self.controller.phase().kind(), PhaseKind::Done | PhaseKind::Fault) {
                     break;
                 }
             }
-            if tracker_arrival == now {
-                let s = self.tracker_sample(next_tracker_measure);
-                self.feed(now, Input::Event(Event::Tracker(s)));
-                next_tracker_measure += tracker_period;
+            if tracker_due == now {
+                match self.devices().poll_frame(now) {
+                    Ok(Some(s)) => {
+                        if s.device_marker.is_some() {
+                            self.last_visible_ns = s.time_ns;
+                        }
+                        self.feed(now, Input::Event(Event::Tracker(s)));
+                    }
+                    Ok(None) => {}
+                    Err(e) => self.device_error(now, "tracker", Err(e)),
+                }
             }
-            if next_injector == now {
-                let s = self.injector_state(now);
-                self.feed(now, Input::Event(Event::Injector(s)));
-                next_injector += 10 * MS;
+            if injector_due == now {
+                self.update_active_line();
+                match Injector::poll_state(&mut self.devices(), now) {
+                    Ok(Some(s)) => self.feed(now, Input::Event(Event::Injector(s))),
+                    Ok(None) => {}
+                    Err(e) => self.device_error(now, "injector", Err(e)),
+                }
             }
             if pending_t == now {
                 self.deliver_due(now);
@@ -834,20 +1194,13 @@ impl Scenario {
             moved_while_stale,
             end_time_ns: now,
             dropout_started_ns: dropout_started,
-            registration: self.or.as_ref().and_then(|o| o.report.clone()),
+            registration: self.dev.or.as_ref().and_then(|o| o.report.clone()),
+            aborted: matches!(
+                self.controller.phase(),
+                foramen_controller::Phase::Done { aborted: true }
+            ),
+            faults: self.faults.records.clone(),
+            operator: operator_log,
         }
-    }
-
-    fn injector_force(&mut self) -> f64 {
-        let Some((t, _)) = self.controller.active_geometry() else {
-            return 0.0;
-        };
-        if !self.needle_attached {
-            return 0.0;
-        }
-        let line = self.true_line(usize::from(t));
-        let depth = line.depth_of(&self.true_tip_sf().origin());
-        let noise: f64 = self.rng.random_range(-0.05..0.05);
-        if depth > 0.0 { 1.0 + 0.08 * depth + noise } else { 0.0 }
     }
 }

@@ -14,6 +14,7 @@ use foramen_controller::config::Plan;
 use foramen_controller::event::{ImageKind, RegistrationResult};
 use foramen_controller::kinematics::{DhParams, Kinematics};
 use foramen_geometry::{Carm, Ct, Device, DeviceMarker, Flange, PatientRef, Point, Pose, RobotBase, Vertebra};
+use foramen_imaging::camera::CarmGeometry;
 use foramen_imaging::drr::{DrrObject, DrrRequest, DrrSettings, render_batch};
 use foramen_imaging::image::Image;
 use foramen_imaging::xray::{SpineDeformation, XrayOutput, XraySettings, expose, random_spine_deformation};
@@ -22,7 +23,7 @@ use nalgebra::{UnitQuaternion, Vector3};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-use super::{Pending, RegistrationSource, Scenario};
+use super::{Pending, RegistrationSource, Scenario, SimDevices};
 use crate::carm::{CarmPoses, CarmSettings};
 use crate::pipeline::{PipelineAssets, PipelineError, PipelineInput, PipelineSettings, ViewImages, register};
 
@@ -227,7 +228,7 @@ impl Scenario {
         let c = centre_ct.coords.coords;
         let placement: Pose<Ct, Ct> = Pose::from_parts(c - r * c + t, r);
         let true_rb_from_ct = nominal_rb_from_ct * placement;
-        s.sf_from_ct = s.rb_from_sf.inverse() * true_rb_from_ct;
+        s.dev.sf_from_ct = s.dev.rb_from_sf.inverse() * true_rb_from_ct;
         let frames: Vec<Pose<Ct, Vertebra>> = assets.anatomy.vertebrae.iter().map(|v| v.centroid_frame).collect();
         let bounds = SpineDeformation {
             max_rotation_deg: [settings.deform_deg; 3],
@@ -270,17 +271,17 @@ impl Scenario {
                 * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), core::f64::consts::PI);
             let centre = centre_rb.coords.coords + up * settings.device_height_mm + Vector3::new(dx, 0.0, 0.0);
             let rb_from_device: Pose<RobotBase, Device> = Pose::from_parts(centre, r);
-            let flange = rb_from_device * s.true_flange_from_device().inverse();
+            let flange = rb_from_device * s.dev.true_flange_from_device().inverse();
             let q = nominal_kin
                 .inverse(&flange, &seed_q, &limits, 300, 1e-6, 1e-8)
                 .ok_or_else(|| bad(format!("taught acquisition configuration {j} is unreachable")))?;
             let _ = configs.push(q);
         }
         config.acquisition.configs = configs;
-        s.q = config.acquisition.configs[0];
+        s.dev.q = config.acquisition.configs[0];
         s.controller = Controller::new(config);
         s.plan = plan;
-        s.or = Some(Box::new(OperatingRoom {
+        s.dev.or = Some(Box::new(OperatingRoom {
             assets,
             settings,
             poses,
@@ -298,33 +299,35 @@ impl Scenario {
         Ok(s)
     }
 
-    /// The true `T^Flange_D` (the world's own chain, [`crate::true_chain`]; the controller may
-    /// hold a calibrated estimate of it, which the world never uses for physics).
-    fn true_flange_from_device(&self) -> Pose<Flange, Device> {
-        self.flange_from_marker * self.marker_from_device
-    }
-
     /// `T^SF_CT` of target `t`'s vertebra (truth: the placement and, in the simulated OR, the
     /// vertebra's deformation).
     pub(super) fn true_sf_from_ct_of(&self, t: usize) -> Pose<PatientRef, Ct> {
-        match &self.or {
+        match &self.dev.or {
             Some(or) => {
                 let m = usize::from(self.plan.targets[t].vertebra);
-                self.sf_from_ct * or.deformation.get(m).copied().unwrap_or_else(Pose::identity)
+                self.dev.sf_from_ct * or.deformation.get(m).copied().unwrap_or_else(Pose::identity)
             }
-            None => self.sf_from_ct,
+            None => self.dev.sf_from_ct,
         }
     }
 
     /// The simulated OR's state, when the scenario runs the pipeline.
     #[must_use]
     pub fn operating_room(&self) -> Option<&OperatingRoom> {
-        self.or.as_deref()
+        self.dev.or.as_deref()
     }
 
     /// The simulated OR's state, to alter (tests).
     pub fn operating_room_mut(&mut self) -> Option<&mut OperatingRoom> {
-        self.or.as_deref_mut()
+        self.dev.or.as_deref_mut()
+    }
+}
+
+impl SimDevices {
+    /// The true `T^Flange_D` (the world's own chain, [`crate::true_chain`]; the controller may
+    /// hold a calibrated estimate of it, which the world never uses for physics).
+    pub(crate) fn true_flange_from_device(&self) -> Pose<Flange, Device> {
+        self.flange_from_marker * self.marker_from_device
     }
 
     /// The C-arm moved to view `view` (the operator positions it).
@@ -338,12 +341,13 @@ impl Scenario {
     }
 
     /// The C-arm takes an image in its current (true) pose: the anatomy, and the injector at
-    /// the robot's true pose for a device image. Records it with the joint readings.
-    pub(super) fn or_acquire(&mut self, image_id: u32, kind: ImageKind) {
+    /// the robot's true pose for a device image. Records it with the joint readings, and returns
+    /// it with the detector's geometry.
+    pub(super) fn or_acquire(&mut self, image_id: u32, kind: ImageKind) -> Option<(Image, CarmGeometry)> {
         let q = self.q;
         let flange_from_device = self.true_flange_from_device();
         let rb_from_flange = self.true_kin.forward(&q);
-        let Some(or) = self.or.as_mut() else { return };
+        let or = self.or.as_mut()?;
         let k = or.view;
         let g = or.settings.carm.detector();
         let view = or
@@ -368,7 +372,7 @@ impl Scenario {
             }];
             or.anatomy_li[k] = render_batch(&req, &DrrSettings::default()).pop();
         }
-        let Some(mut li) = or.anatomy_li[k].clone() else { return };
+        let mut li = or.anatomy_li[k].clone()?;
         if let ImageKind::Device { .. } = kind {
             let carm_from_device: Pose<Carm, Device> = or.poses.true_carm_from_rb * rb_from_flange * flange_from_device;
             let objects = [DrrObject::prepared(&or.assets.device_prepared, carm_from_device).in_view(&view)];
@@ -393,7 +397,8 @@ impl Scenario {
         };
         // The settings were validated with the OR's; an exposure error leaves the image out,
         // and the registration then reports the missing image.
-        let Ok(img) = expose(&li, &xs) else { return };
+        let img = expose(&li, &xs).ok()?;
+        let delivered = img.clone();
         let obs = &mut or.observations;
         if obs.spine.len() <= k {
             obs.spine.resize(k + 1, None);
@@ -415,8 +420,11 @@ impl Scenario {
                 }
             }
         }
+        Some((delivered, g))
     }
+}
 
+impl Scenario {
     /// The registration's input for `request_id`: the observations, the nominal C-arm set-up,
     /// the controller's measurements and configuration, the plan. Nothing else of the world.
     ///
@@ -429,6 +437,7 @@ impl Scenario {
     ) -> Result<PipelineInput, PipelineError> {
         let bad = PipelineError::Input;
         let or = self
+            .dev
             .or
             .as_ref()
             .ok_or_else(|| bad("no simulated C-arm in this scenario".into()))?;
@@ -494,6 +503,7 @@ impl Scenario {
         let wall = Instant::now();
         let outcome = self.pipeline_input(request_id, marker_in_sf).and_then(|input| {
             let or = self
+                .dev
                 .or
                 .as_ref()
                 .ok_or_else(|| PipelineError::Input("no simulated C-arm".into()))?;
@@ -507,7 +517,7 @@ impl Scenario {
                 let r = self.score(request_id, &out);
                 stages.clone_from(&out.stage_seconds);
                 finals.clone_from(&out.finals);
-                if let Some(or) = self.or.as_ref() {
+                if let Some(or) = self.dev.or.as_ref() {
                     self.pending.push((
                         now + or.settings.latency_ns,
                         Pending::Registration(Box::new(out.result)),
@@ -525,7 +535,7 @@ impl Scenario {
                 error: Some(e.to_string()),
             },
         };
-        if let Some(or) = self.or.as_mut() {
+        if let Some(or) = self.dev.or.as_mut() {
             or.report = Some(report);
             or.wall_s = wall_s;
             or.stage_seconds = stages;
@@ -535,7 +545,7 @@ impl Scenario {
 
     /// The pipeline's output against ground truth.
     fn score(&self, request_id: u32, out: &crate::pipeline::PipelineOutput) -> RegistrationReport {
-        let Some(or) = self.or.as_ref() else {
+        let Some(or) = self.dev.or.as_ref() else {
             return RegistrationReport {
                 request_id,
                 vertebrae: Vec::new(),
@@ -553,7 +563,7 @@ impl Scenario {
             .zip(&or.deformation)
             .zip(&out.result.objects)
             .map(|((v, d), o)| {
-                let truth: Pose<PatientRef, Vertebra> = self.sf_from_ct * *d * v.centroid_frame;
+                let truth: Pose<PatientRef, Vertebra> = self.dev.sf_from_ct * *d * v.centroid_frame;
                 let est = o
                     .sf_from_ct
                     .validate()
@@ -561,7 +571,7 @@ impl Scenario {
                 error_of(v.name.clone(), &truth, &est)
             })
             .collect();
-        let flange_from_device = self.true_flange_from_device();
+        let flange_from_device = self.dev.true_flange_from_device();
         let pivot = or.assets.device.rotation_centre.coords.coords;
         let at_pivot = |p: Pose<Carm, Device>| -> Pose<Carm, Device> {
             p * Pose::<Device, Device>::from_parts(pivot, UnitQuaternion::identity())
@@ -570,7 +580,7 @@ impl Scenario {
         let mut device = Vec::new();
         let mut init = Vec::new();
         if let Some(q0) = or.observations.joints.first().copied().flatten() {
-            let truth = or.poses.true_carm_from_rb * self.true_kin.forward(&q0) * flange_from_device;
+            let truth = or.poses.true_carm_from_rb * self.dev.true_kin.forward(&q0) * flange_from_device;
             device.push(error_of("device C0←D0".into(), &at_pivot(truth), &at_pivot(out.device)));
             for (k, (v, est)) in or.poses.true_views.iter().zip(&out.device_init).enumerate() {
                 let t: Pose<Carm, Device> = Pose::from_isometry(*(*v * truth).isometry());
@@ -590,7 +600,7 @@ impl Scenario {
         init.extend(worst);
         for (j, (q, reg)) in configs.iter().zip(&out.result.device_in_sf).enumerate() {
             let truth: Pose<PatientRef, Device> =
-                self.rb_from_sf.inverse() * self.true_kin.forward(q) * flange_from_device;
+                self.dev.rb_from_sf.inverse() * self.dev.true_kin.forward(q) * flange_from_device;
             if let Ok(est) = reg.validate() {
                 device.push(error_of(format!("device SF←D{j}"), &truth, &est));
             }
