@@ -20,10 +20,10 @@ use std::path::{Path, PathBuf};
 use clap::{Parser, Subcommand, ValueEnum};
 use foramen_controller::kinematics::RobotModel;
 use foramen_controller::output::{Command, Trace};
-use foramen_controller::{Controller, Input, PhaseKind};
+use foramen_controller::{Controller, Input};
 use foramen_logs::inspect::{self, ChainBreak};
 use foramen_logs::{Backpressure, LogError, LogMeta, ProcedureLog, Recorder, RecorderOptions};
-use foramen_sim::{Fault, RegistrationSource, RunOutcome, Scenario, ScenarioConfig, StepSink};
+use foramen_sim::{FaultScenario, RunOutcome, Scenario, ScenarioConfig, StepSink};
 
 /// `println!` that ends quietly when stdout is closed (e.g. piped into `head`) instead of
 /// panicking.
@@ -120,12 +120,43 @@ enum Robot {
     Ur10e,
 }
 
+/// The fault scenarios (docs/simulation.md has the table: guard, expected end, measured).
 #[derive(Copy, Clone, Debug, ValueEnum, PartialEq, Eq)]
 enum FaultArg {
-    /// The injector's marker is occluded for 1 s, 10 mm into the first insertion.
+    /// The injector's marker is occluded for 1 s, 10 mm into the first insertion (ends Done).
     TrackerDropout,
-    /// The registration result fails verification (device pose off by 5 mm).
+    /// The patient moves 2.8 mm, 10 mm into the first insertion (ends Done, first target
+    /// retracted, re-registered).
+    PatientMotion,
+    /// The registration result fails verification (device pose off by 5 mm; ends in Hold).
     BadRegistration,
+    /// The load cell reads 25 N for 50 ms, 10 mm into the first insertion (ends Done, first
+    /// target retracted).
+    ForceSpike,
+    /// The e-stop is pressed 10 mm into the first insertion, released 3 s later (ends Done,
+    /// aborted, after a retract).
+    EStop,
+    /// The robot makes a protective stop 10 mm into the first insertion for 1 s (ends Done).
+    ProtectiveStop,
+    /// The second image never arrives (ends Done).
+    LostImage,
+    /// The robot's state stream freezes for 200 ms, 10 mm into the first insertion (ends Done).
+    StaleRobot,
+}
+
+impl FaultArg {
+    fn scenario(self) -> FaultScenario {
+        match self {
+            FaultArg::TrackerDropout => FaultScenario::TrackerDropout,
+            FaultArg::PatientMotion => FaultScenario::PatientMotion,
+            FaultArg::BadRegistration => FaultScenario::BadRegistration,
+            FaultArg::ForceSpike => FaultScenario::ForceSpike,
+            FaultArg::EStop => FaultScenario::EStop,
+            FaultArg::ProtectiveStop => FaultScenario::ProtectiveStop,
+            FaultArg::LostImage => FaultScenario::LostImage,
+            FaultArg::StaleRobot => FaultScenario::StaleRobot,
+        }
+    }
 }
 
 #[derive(Copy, Clone, Debug, ValueEnum, PartialEq, Eq)]
@@ -497,15 +528,8 @@ fn scenario_config(args: &SimulateArgs, seed: u64) -> ScenarioConfig {
         pace: args.pace,
         ..ScenarioConfig::default()
     };
-    match args.fault {
-        Some(FaultArg::TrackerDropout) => {
-            cfg.faults.push(Fault::TrackerDropout {
-                at_depth_mm: 10.0,
-                duration_ns: 1_000_000_000,
-            });
-        }
-        Some(FaultArg::BadRegistration) => cfg.registration = RegistrationSource::Mislabelled,
-        None => {}
+    if let Some(f) = args.fault {
+        f.scenario().apply(&mut cfg);
     }
     cfg
 }
@@ -628,12 +652,12 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
             all_ok &= finish_log(sink, &path);
         }
         errors.extend(outcome.targets.iter().map(|t| t.tip_error_mm));
-        let expected = if args.fault == Some(FaultArg::BadRegistration) {
-            PhaseKind::Hold
-        } else {
-            PhaseKind::Done
-        };
-        all_ok &= outcome.final_phase == expected && !outcome.moved_while_stale;
+        // The documented end of the scenario (Done with every target without a fault).
+        let expected = cfg.expected_end();
+        let targets = scenario.plan().targets.len();
+        let as_expected = expected.matches(&outcome, targets);
+        print_fault_outcome(&outcome, &expected.describe(targets), as_expected);
+        all_ok &= as_expected && !outcome.moved_while_stale;
     }
     if args.runs > 1 && !errors.is_empty() {
         let n = errors.len() as f64;
@@ -749,6 +773,32 @@ fn print_report(o: &RunOutcome, wall_s: f64) {
     for (t, from, to) in &o.transitions {
         outln!("  t={:8.3} s  {:?} -> {:?}", *t as f64 * 1e-9, from, to);
     }
+}
+
+/// What was injected and how the procedure ended against its documented end.
+fn print_fault_outcome(o: &RunOutcome, expected: &str, as_expected: bool) {
+    for f in &o.faults {
+        let until = f
+            .ended_ns
+            .map_or(String::new(), |t| format!(" until t={:.3} s", t as f64 * 1e-9));
+        outln!(
+            "fault: {} — injected at t={:.3} s{until}",
+            f.what,
+            f.started_ns as f64 * 1e-9
+        );
+    }
+    for (t, op) in &o.operator {
+        outln!("operator: {op:?} at t={:.3} s", *t as f64 * 1e-9);
+    }
+    let ended = if o.aborted {
+        format!("{:?} (aborted), {} targets", o.final_phase, o.targets.len())
+    } else {
+        format!("{:?}, {} targets", o.final_phase, o.targets.len())
+    };
+    outln!(
+        "end: {ended}; expected {expected}: {}",
+        if as_expected { "as expected" } else { "NOT AS EXPECTED" }
+    );
 }
 
 /// The pipeline's registration against the simulated truth (never fed back).

@@ -390,278 +390,29 @@ impl World {
     }
 
     /// Checks one step's outputs against the model; `Err` names the violated property.
-    #[allow(clippy::too_many_lines)]
     fn observe(&mut self, t: u64, fed: &Fed, c0: usize, t0: usize, invalid: bool) -> Result<(), String> {
-        let period = self.period;
-        let g = self.sc.controller.config().guards.clone();
-        let traces: Vec<Trace> = self.sc.traces[t0..].to_vec();
-        let commands: Vec<Command> = self.sc.commands[c0..].to_vec();
-        let m = &mut self.model;
-        let fail = |what: &str| Err(format!("t={t} ns, input {fed:?}: {what}"));
-        if let Fed::Tracker { visible_at: Some(meas) } = fed {
-            m.last_visible_meas = *meas;
-        }
-        if let (Fed::Tracker { visible_at: Some(meas) }, Some(at)) = (fed, m.moved_at) {
-            if *meas >= at {
-                m.move_seen = true;
-            }
-        }
-        // One input's commands are checked before its traces: within one input the controller
-        // stops before it transitions (Hold, arrival), and the order between the two queues is
-        // not recorded, so the commands are judged against the phase before the input.
-        let dt_ns = match m.last_control {
-            Some(l) => t.saturating_sub(l).clamp(1, 2 * period),
-            None => period,
+        let ctx = Ctx {
+            period: self.period,
+            latency: self.latency,
+            lines: &self.lines,
+            zones: &self.zones,
+            vmax: self.vmax,
+            amax: self.amax,
+            guards: self.sc.controller.config().guards.clone(),
         };
-        let dt = dt_ns as f64 * 1e-9;
-        let mut moved_now = false;
-        for c in &commands {
-            if let Some(h) = m.expect_stop.take() {
-                if !matches!(c, Command::Stop { .. }) {
-                    return fail(&format!("{h}: the next command is {c:?}, not Stop"));
-                }
-            }
-            match c {
-                Command::Stop { cause } => {
-                    m.prev_qd = [0.0; 6];
-                    m.motion_enabled = false;
-                    m.prev_setpoint = None;
-                    let _: &StopCause = cause;
-                }
-                Command::JointVelocity { qd, setpoint } => {
-                    // H11: nothing non-finite leaves the controller.
-                    if !qd.iter().all(|x| x.is_finite()) {
-                        return fail("H11: non-finite joint velocity");
-                    }
-                    let nonzero = qd.iter().any(|x| *x != 0.0);
-                    moved_now |= nonzero;
-                    if nonzero && !m.motion_enabled {
-                        return fail("stop: nonzero velocity after a Stop without a transition into a motion phase");
-                    }
-                    // H8.
-                    if nonzero && m.estopped {
-                        return fail("H8: nonzero velocity after EStop/Abort before an operator Retract");
-                    }
-                    // H4: joint speed and acceleration.
-                    for i in 0..6 {
-                        if qd[i].abs() > self.vmax[i] + 1e-9 {
-                            return fail(&format!("H4: joint {i} speed {} > {}", qd[i], self.vmax[i]));
-                        }
-                        let dv = (qd[i] - m.prev_qd[i]).abs();
-                        let slowing = qd[i] * m.prev_qd[i] >= 0.0 && qd[i].abs() <= m.prev_qd[i].abs();
-                        if dv > self.amax[i] * dt + 1e-9 && !(ALLOW_TIP_SCALE_DECELERATION && slowing) {
-                            return fail(&format!(
-                                "H4: joint {i} velocity step {dv} > {} (dt {dt})",
-                                self.amax[i] * dt
-                            ));
-                        }
-                    }
-                    // H5: no motion on stale device data.
-                    let stale_limit = g.tracker_max_age_ns + self.latency + 2 * period;
-                    if nonzero && t.saturating_sub(m.last_visible_meas) > stale_limit {
-                        return fail(&format!(
-                            "H5: motion {} ms after the last visible device marker measurement",
-                            t.saturating_sub(m.last_visible_meas) / MS
-                        ));
-                    }
-                    if let Fed::Robot(s) = fed {
-                        let max_age = u64::from(g.robot_max_missed_cycles) * period;
-                        if nonzero && t.saturating_sub(s.time_ns) > max_age {
-                            return fail("H5: motion commanded from a stale robot state");
-                        }
-                    }
-                    match setpoint {
-                        None => m.prev_setpoint = None,
-                        Some(sp) => {
-                            // H1: line motion needs a verified registration.
-                            if !m.ever_verified {
-                                return fail("H1: line motion before any RegistrationVerified");
-                            }
-                            let toward = matches!(m.phase, PhaseKind::Approach | PhaseKind::Insert);
-                            if toward && !m.verified {
-                                return fail("H1: approach/insert motion without a valid verified registration");
-                            }
-                            // H6: no motion toward the patient once its motion is visible.
-                            let deeper = m
-                                .prev_setpoint
-                                .is_none_or(|(pt, pd)| pt != sp.target || sp.depth_mm > pd);
-                            if toward && nonzero && m.move_seen && (m.phase == PhaseKind::Approach || deeper) {
-                                return fail(
-                                    "H6: motion toward the patient after patient motion, without re-registration",
-                                );
-                            }
-                            // H3/H2 on the setpoint, against the true line.
-                            let line = &self.lines[usize::from(sp.target)];
-                            // (Retract starts from the estimated tip depth, which may lie up to
-                            // the target tolerance past the target; it must only back out.)
-                            if m.phase == PhaseKind::Retract {
-                                if let Some((pt, pd)) = m.prev_setpoint {
-                                    if pt == sp.target && sp.depth_mm > pd + 1e-9 {
-                                        return fail("H3: a retract setpoint advanced into the patient");
-                                    }
-                                }
-                            } else if !(sp.depth_mm <= line.length() + 1e-9) {
-                                return fail(&format!(
-                                    "H3: setpoint depth {} past the target {}",
-                                    sp.depth_mm,
-                                    line.length()
-                                ));
-                            }
-                            let lat = if m.phase == PhaseKind::Retract {
-                                let p = sp.position.coords;
-                                match m.retract_line {
-                                    None => {
-                                        m.retract_line = Some((p, None));
-                                        0.0
-                                    }
-                                    Some((p0, None)) => {
-                                        let d = p - p0;
-                                        if d.norm() > 1e-6 {
-                                            m.retract_line = Some((p0, Some(d.normalize())));
-                                        }
-                                        0.0
-                                    }
-                                    Some((p0, Some(u))) => {
-                                        let d = p - p0;
-                                        (d - u * d.dot(&u)).norm() / (1.0 + d.norm() * 1e-9)
-                                    }
-                                }
-                            } else {
-                                line.lateral_distance(&sp.position)
-                            };
-                            if !(lat <= 1e-6) {
-                                let which = if m.phase == PhaseKind::Retract {
-                                    "retract"
-                                } else {
-                                    "true"
-                                };
-                                return fail(&format!("H2: setpoint {lat} mm off the {which} line"));
-                            }
-                            if m.phase != PhaseKind::Retract
-                                && !((line.depth_of(&sp.position) - sp.depth_mm).abs() <= 1e-6)
-                            {
-                                return fail("H3: setpoint depth inconsistent with its position");
-                            }
-                            // H4: setpoint advance in tissue.
-                            if let Some((pt, pd)) = m.prev_setpoint {
-                                if pt == sp.target
-                                    && sp.depth_mm > 0.0
-                                    && sp.depth_mm - pd > g.tissue_speed_mm_s * dt + 1e-9
-                                {
-                                    return fail(&format!("H4: setpoint advanced {} mm in {dt} s", sp.depth_mm - pd));
-                                }
-                            }
-                            m.prev_setpoint = Some((sp.target, sp.depth_mm));
-                        }
-                    }
-                    m.prev_qd = *qd;
-                }
-                Command::PositionCarm { .. }
-                | Command::AcquireImage { .. }
-                | Command::RequestRegistration { .. }
-                | Command::DetachNeedle
-                | Command::Alarm { .. } => {}
-            }
-        }
-        let mut rejected = false;
-        for tr in &traces {
-            match tr {
-                Trace::Transition { to, cause, .. } => {
-                    m.phase = *to;
-                    if *to == PhaseKind::Retract {
-                        m.retract_line = None;
-                    }
-                    if is_motion_kind(*to) {
-                        m.motion_enabled = true;
-                    }
-                    if *to == PhaseKind::Hold {
-                        self.coverage.stops += 1;
-                        if matches!(cause, Cause::Guard(Hazard::H6PatientMotion | Hazard::H1Registration)) {
-                            m.verified = false;
-                        }
-                    }
-                    if *to == PhaseKind::SafeStop {
-                        self.coverage.stops += 1;
-                    }
-                    if *to == PhaseKind::Insert {
-                        self.coverage.insert = true;
-                    }
-                    if *to == PhaseKind::Retract && *cause == Cause::Operator {
-                        m.estopped = false;
-                    }
-                }
-                Trace::RegistrationVerified { .. } => {
-                    if invalid {
-                        return fail("H1: a registration result that must fail verification was verified");
-                    }
-                    m.verified = true;
-                    m.ever_verified = true;
-                    m.moved_at = None;
-                    m.move_seen = false;
-                    m.patient_offset = [0.0; 3];
-                }
-                Trace::RegistrationRejected { .. } => m.verified = false,
-                Trace::InputRejected { .. } => rejected = true,
-                Trace::InsertionComplete { target, in_zone, .. } => {
-                    // H3/H2: the insertion ends inside the safety zone, by the estimate and by truth.
-                    if !in_zone {
-                        return fail("H3: InsertionComplete with in_zone == false");
-                    }
-                    let tip = self.sc.true_tip_sf().origin();
-                    let depth = self.zones[usize::from(*target)].signed_depth(&tip);
-                    if !(depth <= 0.0) {
-                        return fail(&format!(
-                            "H3: true tip outside the true safety zone at completion (depth {depth})"
-                        ));
-                    }
-                    m.completions += 1;
-                    self.coverage.completions += 1;
-                }
-                Trace::Guard { .. } | Trace::PlanRejected { .. } | Trace::PlanAccepted { .. } => {}
-                Trace::ConfigNotRepeated { .. } | Trace::Dropped { .. } => {}
-            }
-        }
-        // Trace completeness: the phase the transitions imply is the controller's.
-        let actual = self.sc.controller.phase().kind();
-        if actual != m.phase {
-            return fail(&format!(
-                "trace: transitions imply {:?}, controller is in {actual:?}",
-                m.phase
-            ));
-        }
-        // H11: every invalid input is rejected and recorded.
-        if invalid && !rejected && !matches!(fed, Fed::Scripted | Fed::Other) {
-            return fail("H11: an invalid input was not rejected");
-        }
-        if invalid && matches!(fed, Fed::Other) && !rejected {
-            return fail("H11: an invalid input was not rejected");
-        }
-        if let Fed::Robot(_) = fed {
-            if !rejected {
-                m.last_control = Some(t);
-            }
-            // H2 by ground truth: the true tip may not stay far off the true line in tissue while
-            // the controller keeps inserting it. (Retraction is exempt: a needle that is off the
-            // line — the patient moved, or it deviated — must still come out, straight along
-            // its own axis, which the setpoint checks above verify.)
-            let mut deviated = false;
-            if let Some((tgt, _)) = self.sc.controller.active_geometry() {
-                if m.phase == PhaseKind::Insert {
-                    let line = &self.lines[usize::from(tgt)];
-                    let tip = self.sc.true_tip_sf().origin();
-                    deviated = line.depth_of(&tip) > 0.0 && line.lateral_distance(&tip) > g.lateral_stop_mm + 0.5;
-                }
-            }
-            if deviated {
-                let since = *m.deviation_since.get_or_insert(t);
-                if moved_now && t - since > 300 * MS {
-                    return fail("H2: moving with the true tip > lateral_stop + 0.5 mm off the line for > 300 ms");
-                }
-            } else {
-                m.deviation_since = None;
-            }
-        }
-        Ok(())
+        let sc = &self.sc;
+        let step = Step {
+            t,
+            fed,
+            commands: &sc.commands[c0..],
+            traces: &sc.traces[t0..],
+            actual: sc.controller.phase().kind(),
+            active_target: sc.controller.active_geometry().map(|(target, _)| target),
+            invalid,
+        };
+        check_step(&mut self.model, &mut self.coverage, &ctx, &step, &|| {
+            Some(sc.true_tip_sf().origin())
+        })
     }
 
     fn robot_state_now(&mut self, t: u64) -> RobotState {
@@ -1004,6 +755,314 @@ impl World {
     }
 }
 
+/// What one check needs besides the step: the limits and the true lines and zones.
+pub struct Ctx<'a> {
+    /// Control period (ns).
+    pub period: u64,
+    /// Tracker latency (ns).
+    pub latency: u64,
+    /// True lines per target (`SF`).
+    pub lines: &'a [Line<PatientRef>],
+    /// True safety zones per target (`SF`).
+    pub zones: &'a [ConvexZone<PatientRef>],
+    /// Joint speed limits.
+    pub vmax: [f64; 6],
+    /// Joint acceleration limits.
+    pub amax: [f64; 6],
+    /// The guard thresholds.
+    pub guards: foramen_controller::config::GuardThresholds,
+}
+
+/// One controller input and what it produced.
+pub struct Step<'a> {
+    t: u64,
+    fed: &'a Fed,
+    commands: &'a [Command],
+    traces: &'a [Trace],
+    actual: PhaseKind,
+    active_target: Option<u8>,
+    invalid: bool,
+}
+
+/// Checks one step's outputs against the model; `Err` names the violated property. `truth`
+/// gives the true tip (`None` skips the checks against ground truth).
+#[allow(clippy::too_many_lines)]
+fn check_step(
+    m: &mut Model,
+    coverage: &mut Coverage,
+    ctx: &Ctx<'_>,
+    step: &Step<'_>,
+    truth: &dyn Fn() -> Option<foramen_geometry::Point<PatientRef>>,
+) -> Result<(), String> {
+    let (t, fed, invalid) = (step.t, step.fed, step.invalid);
+    let period = ctx.period;
+    let g = ctx.guards.clone();
+    let traces = step.traces;
+    let commands = step.commands;
+    let fail = |what: &str| Err(format!("t={t} ns, input {fed:?}: {what}"));
+    if let Fed::Tracker { visible_at: Some(meas) } = fed {
+        m.last_visible_meas = *meas;
+    }
+    if let (Fed::Tracker { visible_at: Some(meas) }, Some(at)) = (fed, m.moved_at) {
+        if *meas >= at {
+            m.move_seen = true;
+        }
+    }
+    // One input's commands are checked before its traces: within one input the controller
+    // stops before it transitions (Hold, arrival), and the order between the two queues is
+    // not recorded, so the commands are judged against the phase before the input.
+    let dt_ns = match m.last_control {
+        Some(l) => t.saturating_sub(l).clamp(1, 2 * period),
+        None => period,
+    };
+    let dt = dt_ns as f64 * 1e-9;
+    let mut moved_now = false;
+    for c in commands {
+        if let Some(h) = m.expect_stop.take() {
+            if !matches!(c, Command::Stop { .. }) {
+                return fail(&format!("{h}: the next command is {c:?}, not Stop"));
+            }
+        }
+        match c {
+            Command::Stop { cause } => {
+                m.prev_qd = [0.0; 6];
+                m.motion_enabled = false;
+                m.prev_setpoint = None;
+                let _: &StopCause = cause;
+            }
+            Command::JointVelocity { qd, setpoint } => {
+                // H11: nothing non-finite leaves the controller.
+                if !qd.iter().all(|x| x.is_finite()) {
+                    return fail("H11: non-finite joint velocity");
+                }
+                let nonzero = qd.iter().any(|x| *x != 0.0);
+                moved_now |= nonzero;
+                if nonzero && !m.motion_enabled {
+                    return fail("stop: nonzero velocity after a Stop without a transition into a motion phase");
+                }
+                // H8.
+                if nonzero && m.estopped {
+                    return fail("H8: nonzero velocity after EStop/Abort before an operator Retract");
+                }
+                // H4: joint speed and acceleration.
+                for i in 0..6 {
+                    if qd[i].abs() > ctx.vmax[i] + 1e-9 {
+                        return fail(&format!("H4: joint {i} speed {} > {}", qd[i], ctx.vmax[i]));
+                    }
+                    let dv = (qd[i] - m.prev_qd[i]).abs();
+                    let slowing = qd[i] * m.prev_qd[i] >= 0.0 && qd[i].abs() <= m.prev_qd[i].abs();
+                    if dv > ctx.amax[i] * dt + 1e-9 && !(ALLOW_TIP_SCALE_DECELERATION && slowing) {
+                        return fail(&format!(
+                            "H4: joint {i} velocity step {dv} > {} (dt {dt})",
+                            ctx.amax[i] * dt
+                        ));
+                    }
+                }
+                // H5: no motion on stale device data.
+                let stale_limit = g.tracker_max_age_ns + ctx.latency + 2 * period;
+                if nonzero && t.saturating_sub(m.last_visible_meas) > stale_limit {
+                    return fail(&format!(
+                        "H5: motion {} ms after the last visible device marker measurement",
+                        t.saturating_sub(m.last_visible_meas) / MS
+                    ));
+                }
+                if let Fed::Robot(s) = fed {
+                    let max_age = u64::from(g.robot_max_missed_cycles) * period;
+                    if nonzero && t.saturating_sub(s.time_ns) > max_age {
+                        return fail("H5: motion commanded from a stale robot state");
+                    }
+                }
+                match setpoint {
+                    None => m.prev_setpoint = None,
+                    Some(sp) => {
+                        // H1: line motion needs a verified registration.
+                        if !m.ever_verified {
+                            return fail("H1: line motion before any RegistrationVerified");
+                        }
+                        let toward = matches!(m.phase, PhaseKind::Approach | PhaseKind::Insert);
+                        if toward && !m.verified {
+                            return fail("H1: approach/insert motion without a valid verified registration");
+                        }
+                        // H6: no motion toward the patient once its motion is visible.
+                        let deeper = m
+                            .prev_setpoint
+                            .is_none_or(|(pt, pd)| pt != sp.target || sp.depth_mm > pd);
+                        if toward && nonzero && m.move_seen && (m.phase == PhaseKind::Approach || deeper) {
+                            return fail("H6: motion toward the patient after patient motion, without re-registration");
+                        }
+                        // H3/H2 on the setpoint, against the true line.
+                        let line = &ctx.lines[usize::from(sp.target)];
+                        // (Retract starts from the estimated tip depth, which may lie up to
+                        // the target tolerance past the target; it must only back out.)
+                        if m.phase == PhaseKind::Retract {
+                            if let Some((pt, pd)) = m.prev_setpoint {
+                                if pt == sp.target && sp.depth_mm > pd + 1e-9 {
+                                    return fail("H3: a retract setpoint advanced into the patient");
+                                }
+                            }
+                        } else if !(sp.depth_mm <= line.length() + 1e-9) {
+                            return fail(&format!(
+                                "H3: setpoint depth {} past the target {}",
+                                sp.depth_mm,
+                                line.length()
+                            ));
+                        }
+                        let lat = if m.phase == PhaseKind::Retract {
+                            let p = sp.position.coords;
+                            match m.retract_line {
+                                None => {
+                                    m.retract_line = Some((p, None));
+                                    0.0
+                                }
+                                Some((p0, None)) => {
+                                    let d = p - p0;
+                                    if d.norm() > 1e-6 {
+                                        m.retract_line = Some((p0, Some(d.normalize())));
+                                    }
+                                    0.0
+                                }
+                                Some((p0, Some(u))) => {
+                                    let d = p - p0;
+                                    (d - u * d.dot(&u)).norm() / (1.0 + d.norm() * 1e-9)
+                                }
+                            }
+                        } else {
+                            line.lateral_distance(&sp.position)
+                        };
+                        if !(lat <= 1e-6) {
+                            let which = if m.phase == PhaseKind::Retract {
+                                "retract"
+                            } else {
+                                "true"
+                            };
+                            return fail(&format!("H2: setpoint {lat} mm off the {which} line"));
+                        }
+                        if m.phase != PhaseKind::Retract && !((line.depth_of(&sp.position) - sp.depth_mm).abs() <= 1e-6)
+                        {
+                            return fail("H3: setpoint depth inconsistent with its position");
+                        }
+                        // H4: setpoint advance in tissue.
+                        if let Some((pt, pd)) = m.prev_setpoint {
+                            if pt == sp.target
+                                && sp.depth_mm > 0.0
+                                && sp.depth_mm - pd > g.tissue_speed_mm_s * dt + 1e-9
+                            {
+                                return fail(&format!("H4: setpoint advanced {} mm in {dt} s", sp.depth_mm - pd));
+                            }
+                        }
+                        m.prev_setpoint = Some((sp.target, sp.depth_mm));
+                    }
+                }
+                m.prev_qd = *qd;
+            }
+            Command::PositionCarm { .. }
+            | Command::AcquireImage { .. }
+            | Command::RequestRegistration { .. }
+            | Command::DetachNeedle
+            | Command::Alarm { .. } => {}
+        }
+    }
+    let mut rejected = false;
+    for tr in traces {
+        match tr {
+            Trace::Transition { to, cause, .. } => {
+                m.phase = *to;
+                if *to == PhaseKind::Retract {
+                    m.retract_line = None;
+                }
+                if is_motion_kind(*to) {
+                    m.motion_enabled = true;
+                }
+                if *to == PhaseKind::Hold {
+                    coverage.stops += 1;
+                    if matches!(cause, Cause::Guard(Hazard::H6PatientMotion | Hazard::H1Registration)) {
+                        m.verified = false;
+                    }
+                }
+                if *to == PhaseKind::SafeStop {
+                    coverage.stops += 1;
+                }
+                if *to == PhaseKind::Insert {
+                    coverage.insert = true;
+                }
+                if *to == PhaseKind::Retract && *cause == Cause::Operator {
+                    m.estopped = false;
+                }
+            }
+            Trace::RegistrationVerified { .. } => {
+                if invalid {
+                    return fail("H1: a registration result that must fail verification was verified");
+                }
+                m.verified = true;
+                m.ever_verified = true;
+                m.moved_at = None;
+                m.move_seen = false;
+                m.patient_offset = [0.0; 3];
+            }
+            Trace::RegistrationRejected { .. } => m.verified = false,
+            Trace::InputRejected { .. } => rejected = true,
+            Trace::InsertionComplete { target, in_zone, .. } => {
+                // H3/H2: the insertion ends inside the safety zone, by the estimate and by truth.
+                if !in_zone {
+                    return fail("H3: InsertionComplete with in_zone == false");
+                }
+                if let Some(tip) = truth() {
+                    let depth = ctx.zones[usize::from(*target)].signed_depth(&tip);
+                    if !(depth <= 0.0) {
+                        return fail(&format!(
+                            "H3: true tip outside the true safety zone at completion (depth {depth})"
+                        ));
+                    }
+                }
+                m.completions += 1;
+                coverage.completions += 1;
+            }
+            Trace::Guard { .. } | Trace::PlanRejected { .. } | Trace::PlanAccepted { .. } => {}
+            Trace::ConfigNotRepeated { .. } | Trace::Dropped { .. } => {}
+        }
+    }
+    // Trace completeness: the phase the transitions imply is the controller's.
+    let actual = step.actual;
+    if actual != m.phase {
+        return fail(&format!(
+            "trace: transitions imply {:?}, controller is in {actual:?}",
+            m.phase
+        ));
+    }
+    // H11: every invalid input is rejected and recorded.
+    if invalid && !rejected && !matches!(fed, Fed::Scripted | Fed::Other) {
+        return fail("H11: an invalid input was not rejected");
+    }
+    if invalid && matches!(fed, Fed::Other) && !rejected {
+        return fail("H11: an invalid input was not rejected");
+    }
+    if let Fed::Robot(_) = fed {
+        if !rejected {
+            m.last_control = Some(t);
+        }
+        // H2 by ground truth: the true tip may not stay far off the true line in tissue while
+        // the controller keeps inserting it. (Retraction is exempt: a needle that is off the
+        // line — the patient moved, or it deviated — must still come out, straight along
+        // its own axis, which the setpoint checks above verify.)
+        let mut deviated = false;
+        if let (Some(tgt), Some(tip)) = (step.active_target, truth()) {
+            if m.phase == PhaseKind::Insert {
+                let line = &ctx.lines[usize::from(tgt)];
+                deviated = line.depth_of(&tip) > 0.0 && line.lateral_distance(&tip) > g.lateral_stop_mm + 0.5;
+            }
+        }
+        if deviated {
+            let since = *m.deviation_since.get_or_insert(t);
+            if moved_now && t - since > 300 * MS {
+                return fail("H2: moving with the true tip > lateral_stop + 0.5 mm off the line for > 300 ms");
+            }
+        } else {
+            m.deviation_since = None;
+        }
+    }
+    Ok(())
+}
+
 /// Plays a case against a fresh scenario with `disabled` guards off; `Err` describes the first
 /// violated invariant (or a panic, H11).
 pub fn check_case(case: &Case, disabled: &[Hazard]) -> Result<World, String> {
@@ -1042,4 +1101,180 @@ pub fn outputs_bytes(w: &World) -> (Vec<u8>, Vec<u8>) {
         postcard::to_stdvec(&w.sc.commands).expect("serialise"),
         postcard::to_stdvec(&w.sc.traces).expect("serialise"),
     )
+}
+
+/// The reference model as a [`foramen_sim::StepSink`]: it checks every controller input of a
+/// run driven by [`Scenario::run`] (e.g. a fault scenario) as it happens, from the input and
+/// what the controller produced. It has no ground truth while the run goes on (the checks
+/// against the true tip are left to the run's outcome: zones and lateral deviation of the
+/// completed insertions), and it notices patient motion itself, from the patient marker moving
+/// more than 2 mm from where it was after the last verified registration.
+pub struct CheckSink {
+    model: Model,
+    coverage: Coverage,
+    period: u64,
+    latency: u64,
+    lines: Vec<Line<PatientRef>>,
+    zones: Vec<ConvexZone<PatientRef>>,
+    vmax: [f64; 6],
+    amax: [f64; 6],
+    guards: foramen_controller::config::GuardThresholds,
+    fed: Fed,
+    invalid: bool,
+    last_robot_time: Option<u64>,
+    patient_reference: Option<Vector3<f64>>,
+    take_reference: bool,
+    /// Optional second sink (e.g. the log recorder).
+    pub inner: Option<Box<dyn foramen_sim::StepSink>>,
+    /// The first violated invariant.
+    pub error: Option<String>,
+    /// Inputs checked.
+    pub checked: u64,
+}
+
+impl CheckSink {
+    /// A checker for `sc` (its true lines and zones are taken now).
+    pub fn new(sc: &mut Scenario) -> Result<Self, String> {
+        let cfg = sc.controller.config().clone();
+        let lim = cfg.joint_limits.with_margin(cfg.guards.joint_margin_rad);
+        let sf_from_ct = sc.registration_result(0).objects[0]
+            .sf_from_ct
+            .validate()
+            .map_err(|e| format!("{e:?}"))?;
+        let n = sc.plan().targets.len();
+        Ok(Self {
+            model: Model {
+                phase: PhaseKind::Idle,
+                verified: false,
+                ever_verified: false,
+                moved_at: None,
+                move_seen: false,
+                patient_offset: [0.0; 3],
+                estopped: false,
+                expect_stop: None,
+                prev_qd: [0.0; 6],
+                last_control: None,
+                prev_setpoint: None,
+                retract_line: None,
+                motion_enabled: false,
+                last_visible_meas: 0,
+                deviation_since: None,
+                completions: 0,
+            },
+            coverage: Coverage::default(),
+            period: sc.period(),
+            latency: sc.scenario_config().tracker_latency_ns,
+            lines: (0..n).map(|t| sc.true_line(t)).collect(),
+            zones: sc
+                .plan()
+                .targets
+                .iter()
+                .map(|t| t.zone.transformed(&sf_from_ct))
+                .collect(),
+            vmax: lim.velocity_max,
+            amax: lim.acceleration_max,
+            guards: cfg.guards.clone(),
+            fed: Fed::Other,
+            invalid: false,
+            last_robot_time: None,
+            patient_reference: None,
+            take_reference: false,
+            inner: None,
+            error: None,
+            checked: 0,
+        })
+    }
+
+    /// Coverage of the run so far.
+    pub fn coverage(&self) -> &Coverage {
+        &self.coverage
+    }
+}
+
+impl foramen_sim::StepSink for CheckSink {
+    fn input(&mut self, now: u64, input: &Input) {
+        if let Some(s) = self.inner.as_mut() {
+            s.input(now, input);
+        }
+        self.invalid = false;
+        self.fed = match input {
+            Input::Timeout => Fed::Timeout,
+            Input::Event(Event::Robot(s)) => {
+                let finite = s.q.iter().chain(&s.qd).all(|x| x.is_finite());
+                let newer = self.last_robot_time.is_none_or(|l| s.time_ns > l);
+                self.invalid = !finite || !newer;
+                if !self.invalid {
+                    self.last_robot_time = Some(s.time_ns);
+                }
+                Fed::Robot(s.clone())
+            }
+            Input::Event(Event::Tracker(s)) => {
+                if let Some(p) = s.patient_marker {
+                    let p = Vector3::new(p.translation[0], p.translation[1], p.translation[2]);
+                    if self.take_reference {
+                        self.patient_reference = Some(p);
+                        self.take_reference = false;
+                    } else if let Some(r) = self.patient_reference {
+                        if (p - r).norm() > 2.0 && self.model.moved_at.is_none() {
+                            self.model.moved_at = Some(s.time_ns);
+                        }
+                    }
+                }
+                Fed::Tracker {
+                    visible_at: s.device_marker.map(|_| s.time_ns),
+                }
+            }
+            Input::Event(Event::Injector(_)) => Fed::Injector,
+            Input::Event(Event::Image(_) | Event::Registration(_)) => Fed::Scripted,
+            Input::Event(Event::Operator(o)) => {
+                if matches!(o, Operator::EStop | Operator::Abort) {
+                    self.model.estopped = true;
+                    self.model.expect_stop = Some("H8");
+                }
+                Fed::Operator(*o)
+            }
+            Input::Event(Event::LoadPlan(_)) => Fed::Other,
+        };
+    }
+
+    fn outputs(
+        &mut self,
+        now: u64,
+        commands: &[Command],
+        traces: &[Trace],
+        controller: &foramen_controller::Controller,
+    ) {
+        if let Some(s) = self.inner.as_mut() {
+            s.outputs(now, commands, traces, controller);
+        }
+        self.checked += 1;
+        if traces.iter().any(|t| matches!(t, Trace::RegistrationVerified { .. })) {
+            self.take_reference = true;
+            self.patient_reference = None;
+        }
+        if self.error.is_some() {
+            return;
+        }
+        let ctx = Ctx {
+            period: self.period,
+            latency: self.latency,
+            lines: &self.lines,
+            zones: &self.zones,
+            vmax: self.vmax,
+            amax: self.amax,
+            guards: self.guards.clone(),
+        };
+        let step = Step {
+            t: now,
+            fed: &self.fed,
+            commands,
+            traces,
+            actual: controller.phase().kind(),
+            active_target: controller.active_geometry().map(|(t, _)| t),
+            invalid: self.invalid,
+        };
+        if let Err(e) = check_step(&mut self.model, &mut self.coverage, &ctx, &step, &|| None) {
+            self.error = Some(e);
+        }
+    }
 }

@@ -1035,6 +1035,8 @@ impl Scenario {
                     let near_line = line.lateral_distance(&tip) < 5.0;
                     if prev_tip.is_some_and(|(_, _, pt)| pt != t) {
                         prev_tip = None;
+                        // A new target (the last one completed, or was abandoned by a retract).
+                        max_lateral = 0.0;
                     }
                     if depth > 0.0 && near_line {
                         if phase == PhaseKind::Insert {
@@ -1056,6 +1058,8 @@ impl Scenario {
                                 Fault::PatientMotion { offset_mm, .. } => {
                                     self.dev
                                         .move_patient(Vector3::new(offset_mm[0], offset_mm[1], offset_mm[2]));
+                                    // The jump is the patient's, not a tip speed the robot drove.
+                                    prev_tip = None;
                                 }
                                 Fault::EStop { .. } | Fault::ProtectiveStop { .. } => {
                                     // The robot brakes at once.
