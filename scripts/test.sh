@@ -31,6 +31,8 @@ cargo test --workspace
 
 echo "== guard teeth: each guard disabled in turn must be caught"
 cargo test --features guard-switches --test guard_teeth --test plan_checks
+# The fault scenarios without the guard that answers each: their checks must fail.
+cargo test --features guard-switches --test faults without_its_guard
 
 echo "== reduced simulation study: 10 seeded trials of the single-view, joint and multi-view device workflows (CI preset), gated"
 # The full study (1000 trials, every workflow) is `cargo run --release -- study` (README). This

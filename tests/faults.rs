@@ -7,6 +7,9 @@
 //! replays bit-exactly, and `foramen simulate --fault NAME` prints what happened and exits
 //! with the status of the expected end.
 
+// `ensure!` negates its condition: a NaN must fail a check.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 mod common;
 
 use std::io::Cursor;
@@ -60,11 +63,28 @@ fn expected_guard(f: FaultScenario) -> (Hazard, Decision) {
     }
 }
 
-fn run_checked(f: FaultScenario) -> (Scenario, RunOutcome, Vec<u8>) {
+/// Fails with the message unless the condition holds.
+macro_rules! ensure {
+    ($cond:expr, $($msg:tt)*) => {
+        if !$cond {
+            return Err(format!($($msg)*));
+        }
+    };
+}
+
+/// Runs scenario `f` (with `disabled` guards off, `guard-switches` builds only) under the
+/// reference model and a log recorder; returns the scenario, its outcome and its log.
+fn run_checked(f: FaultScenario, disabled: &[Hazard]) -> Result<(Scenario, RunOutcome, Vec<u8>), String> {
     let mut cfg = ScenarioConfig::default();
     f.apply(&mut cfg);
     let mut sc = Scenario::new(cfg);
-    let mut check = CheckSink::new(&mut sc).expect("checker");
+    #[cfg(feature = "guard-switches")]
+    for h in disabled {
+        sc.controller.disable_guard(*h);
+    }
+    #[cfg(not(feature = "guard-switches"))]
+    assert!(disabled.is_empty(), "guard switches need the `guard-switches` feature");
+    let mut check = CheckSink::new(&mut sc)?;
     let writer = std::rc::Rc::new(std::cell::RefCell::new(Some(
         LogWriter::new(Cursor::new(Vec::new()), sc.controller.config(), &LogMeta::default()).expect("log starts"),
     )));
@@ -76,26 +96,24 @@ fn run_checked(f: FaultScenario) -> (Scenario, RunOutcome, Vec<u8>) {
     let o = sc.run();
     let sink: Box<dyn std::any::Any> = sc.sink.take().expect("sink");
     let check = sink.downcast::<CheckSink>().expect("the checker");
-    assert!(
-        check.error.is_none(),
-        "{}: {}",
-        f.name(),
-        check.error.as_deref().unwrap_or("")
-    );
-    assert_eq!(check.checked, o.inputs, "{}: every input was checked", f.name());
+    if let Some(e) = &check.error {
+        return Err(format!("{}: invariant violated: {e}", f.name()));
+    }
+    ensure!(check.checked == o.inputs, "{}: not every input was checked", f.name());
     drop(check);
     let w = writer.borrow_mut().take().expect("writer");
     let (_, cursor) = w.finish().expect("log finishes");
-    (sc, o, cursor.into_inner())
+    Ok((sc, o, cursor.into_inner()))
 }
 
-fn check_scenario(f: FaultScenario) {
-    let (sc, o, log) = run_checked(f);
+/// Every property of scenario `f` (module docs); `Err` names the first that fails.
+fn verdict(f: FaultScenario, disabled: &[Hazard]) -> Result<(), String> {
+    let (sc, o, log) = run_checked(f, disabled)?;
     let name = f.name();
     let cfg = sc.scenario_config();
     let n = sc.plan().targets.len();
     let expected = cfg.expected_end();
-    assert!(
+    ensure!(
         expected.matches(&o, n),
         "{name}: ended {:?} (aborted {}) with {} targets, expected {}; transitions {:?}",
         o.final_phase,
@@ -109,31 +127,23 @@ fn check_scenario(f: FaultScenario) {
     let start = if f == FaultScenario::BadRegistration {
         0
     } else {
-        assert_eq!(o.faults.len(), 1, "{name}: the fault fired once: {:?}", o.faults);
+        ensure!(o.faults.len() == 1, "{name}: the fault fired once: {:?}", o.faults);
         o.faults[0].started_ns
     };
     let (hazard, decision) = expected_guard(f);
-    let fired = o
+    let Some(fired) = o
         .guard_events
         .iter()
         .find(|g| g.1 == hazard && g.2 == decision && g.0 >= start)
-        .unwrap_or_else(|| {
-            panic!(
-                "{name}: no {hazard:?} {decision:?} after t={start}: {:?}",
-                o.guard_events
-            )
-        });
+    else {
+        return Err(format!(
+            "{name}: no {hazard:?} {decision:?} after t={start}: {:?}",
+            o.guard_events
+        ));
+    };
     // Within 100 ms of the fault for the device faults that act at once.
-    if matches!(
-        f,
-        FaultScenario::PatientMotion
-            | FaultScenario::ForceSpike
-            | FaultScenario::EStop
-            | FaultScenario::ProtectiveStop
-            | FaultScenario::StaleRobot
-            | FaultScenario::TrackerDropout
-    ) {
-        assert!(
+    if !matches!(f, FaultScenario::BadRegistration | FaultScenario::LostImage) {
+        ensure!(
             fired.0 - start <= 100_000_000,
             "{name}: guard {} ms late",
             (fired.0 - start) / 1_000_000
@@ -142,25 +152,32 @@ fn check_scenario(f: FaultScenario) {
     // Ground truth: completed insertions inside their zones, on the line, at safe speed, and
     // the robot never moved on stale tracker data.
     for t in &o.targets {
-        assert!(t.in_zone && t.tip_error_mm <= 0.5, "{name}: target {} {t:?}", t.target);
-        assert!(
+        ensure!(t.in_zone && t.tip_error_mm <= 0.5, "{name}: target {} {t:?}", t.target);
+        ensure!(
             t.max_lateral_mm < 1.0,
             "{name}: target {} lateral {}",
             t.target,
             t.max_lateral_mm
         );
     }
-    assert!(
+    ensure!(
         o.max_tissue_speed_mm_s <= 2.0,
         "{name}: tissue speed {}",
         o.max_tissue_speed_mm_s
     );
-    assert!(!o.moved_while_stale, "{name}: moved on stale tracker data");
+    ensure!(!o.moved_while_stale, "{name}: moved on stale tracker data");
     // The log replays bit-exactly.
-    let parsed = ProcedureLog::from_bytes(&log).expect("log reads back");
+    let parsed = ProcedureLog::from_bytes(&log).map_err(|e| format!("{name}: log: {e}"))?;
     let r = replay(&parsed);
-    assert!(r.is_exact(), "{name}: replay diverged: {:?}", r.divergence);
-    assert_eq!(r.inputs, o.inputs, "{name}: every input replayed");
+    ensure!(r.is_exact(), "{name}: replay diverged: {:?}", r.divergence);
+    ensure!(r.inputs == o.inputs, "{name}: not every input replayed");
+    Ok(())
+}
+
+fn check_scenario(f: FaultScenario) {
+    if let Err(e) = verdict(f, &[]) {
+        panic!("{e}");
+    }
 }
 
 #[test]
@@ -251,4 +268,32 @@ fn the_cli_reports_the_fault_and_its_end() {
             assert!(text.contains("operator: Retract at t="));
         }
     }
+}
+
+/// Teeth (`cargo test --features guard-switches --test faults`): with the guard that answers a
+/// scenario's fault disabled, the same checks fail.
+#[cfg(feature = "guard-switches")]
+#[test]
+fn without_its_guard_each_fault_scenario_fails_its_checks() {
+    let mut passed = Vec::new();
+    // Not here: the tracker dropout and the lost image, whose holds do not depend on the H5
+    // switch (a missing tip estimate and the image timeout hold in every build; measured:
+    // both pass their checks with H5 disabled).
+    for (f, h) in [
+        (FaultScenario::StaleRobot, Hazard::H5Stale),
+        (FaultScenario::PatientMotion, Hazard::H6PatientMotion),
+        (FaultScenario::BadRegistration, Hazard::H1Registration),
+        (FaultScenario::ForceSpike, Hazard::H7Force),
+        (FaultScenario::EStop, Hazard::H8EStop),
+        (FaultScenario::ProtectiveStop, Hazard::H8EStop),
+    ] {
+        let r = verdict(f, &[h]);
+        eprintln!(
+            "{} without {h:?}: {}",
+            f.name(),
+            r.as_ref().err().map_or("passed", |e| e.as_str())
+        );
+        passed.push((f.name(), r.is_ok()));
+    }
+    assert!(passed.iter().all(|p| !p.1), "{passed:?}");
 }

@@ -1205,6 +1205,27 @@ impl foramen_sim::StepSink for CheckSink {
                 self.invalid = !finite || !newer;
                 if !self.invalid {
                     self.last_robot_time = Some(s.time_ns);
+                    // H8: the robot's own stops. An e-stop is a SafeStop (zero velocity now, no
+                    // motion until an operator Retract); a protective stop in a motion phase
+                    // is a Hold (zero velocity now).
+                    let moving = matches!(
+                        self.model.phase,
+                        PhaseKind::Approach | PhaseKind::Insert | PhaseKind::Retract
+                    );
+                    match s.mode {
+                        RobotMode::EmergencyStop => {
+                            self.model.estopped = true;
+                            if self.model.motion_enabled && self.model.expect_stop.is_none() {
+                                self.model.expect_stop = Some("H8 (robot e-stop)");
+                            }
+                        }
+                        RobotMode::ProtectiveStop
+                            if moving && self.model.motion_enabled && self.model.expect_stop.is_none() =>
+                        {
+                            self.model.expect_stop = Some("H8 (protective stop)");
+                        }
+                        _ => {}
+                    }
                 }
                 Fed::Robot(s.clone())
             }
