@@ -294,8 +294,12 @@ impl Injector for SimDevices {
         Some(self.detach_at.map_or(self.next_injector, |t| t.min(self.next_injector)))
     }
 
-    /// The reading due at `now` is taken before a release that completes at the same instant.
+    /// A reading due at `now` is taken before a release that completes at the same instant
+    /// (after one that completed earlier).
     fn poll_state(&mut self, now: Nanos) -> Result<Option<InjectorState>, SimError> {
+        if self.detach_at.is_some_and(|t| t < now) {
+            self.apply_due_release(now);
+        }
         let reading = if now >= self.next_injector {
             self.next_injector += INJECTOR_PERIOD_NS;
             Some(self.reading(now))
@@ -360,5 +364,135 @@ impl Carm for SimDevices {
             .min_by_key(|(i, (t, _))| (*t, *i))
             .map(|(i, _)| i);
         Ok(first.map(|i| self.images.remove(i).1))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use foramen_controller::event::{ImageKind, RobotMode};
+    use foramen_drivers::{Carm, ImageRequest, Injector, Robot, Tracker};
+
+    use super::{IMAGE_LATENCY_NS, MS};
+    use crate::world::{Fault, FaultState, Faulty};
+    use crate::{Scenario, ScenarioConfig};
+
+    fn scenario(faults: Vec<Fault>) -> Scenario {
+        Scenario::new(ScenarioConfig {
+            faults,
+            ..ScenarioConfig::default()
+        })
+    }
+
+    #[test]
+    fn the_robot_holds_a_command_for_its_hold_time_then_stops() {
+        let mut s = scenario(Vec::new());
+        let d = &mut s.dev;
+        let p = d.period_ns();
+        assert_eq!(Robot::next_due(d), Some(0));
+        d.command_joint_velocity(0, &[0.1; 6], 2 * p).expect("sim");
+        let qd: Vec<[f64; 6]> = (0..4)
+            .map(|k| Robot::poll_state(d, k * p).expect("sim").expect("due").qd)
+            .collect();
+        assert_eq!(qd[0], [0.1; 6]);
+        assert_eq!(qd[2], [0.1; 6]);
+        assert_eq!(qd[3], [0.0; 6], "stopped once the hold time passed");
+        assert!(
+            Robot::poll_state(d, 3 * p).expect("sim").is_none(),
+            "one report per period"
+        );
+    }
+
+    #[test]
+    fn tracker_frames_arrive_after_the_latency_stamped_with_their_measurement_time() {
+        let mut s = scenario(Vec::new());
+        let latency = s.scenario_config().tracker_latency_ns;
+        let d = &mut s.dev;
+        assert_eq!(Tracker::next_due(d), Some(latency));
+        assert!(d.poll_frame(latency - 1).expect("sim").is_none());
+        let f = d.poll_frame(latency).expect("sim").expect("due");
+        assert_eq!((f.time_ns, f.frame), (0, 1));
+        assert!(f.device_marker.is_some() && f.patient_marker.is_some());
+    }
+
+    #[test]
+    fn the_needle_release_shows_in_the_readings_after_it_completes() {
+        let mut s = scenario(Vec::new());
+        let d = &mut s.dev;
+        d.release_needle(0).expect("sim");
+        assert_eq!(Injector::next_due(d), Some(5 * MS));
+        let r = Injector::poll_state(d, 5 * MS).expect("sim").expect("due");
+        assert!(r.needle_attached);
+        let r = Injector::poll_state(d, 305 * MS).expect("sim").expect("due");
+        assert!(!r.needle_attached, "released 300 ms after the command");
+    }
+
+    #[test]
+    fn the_carm_answers_each_request_once_with_its_id() {
+        let mut s = scenario(Vec::new());
+        let d = &mut s.dev;
+        let req = ImageRequest {
+            request_id: 7,
+            view: 0,
+            kind: ImageKind::Spine,
+        };
+        d.request_image(0, &req).expect("sim");
+        assert_eq!(Carm::next_due(d), Some(IMAGE_LATENCY_NS));
+        assert!(d.poll_image(IMAGE_LATENCY_NS - 1).expect("sim").is_none());
+        let img = d.poll_image(IMAGE_LATENCY_NS).expect("sim").expect("due");
+        assert_eq!((img.arrived.request_id, img.arrived.kind), (7, ImageKind::Spine));
+        assert!(img.pixels.is_none(), "no pixels without the pipeline's OR");
+        assert!(d.poll_image(IMAGE_LATENCY_NS).expect("sim").is_none());
+    }
+
+    #[test]
+    fn faulty_devices_inject_each_fault_only_while_it_lasts() {
+        let faults = vec![
+            Fault::LostImage { nth_request: 0 },
+            Fault::ForceSpike {
+                at_depth_mm: 0.0,
+                force_n: 30.0,
+                duration_ns: 20 * MS,
+            },
+            Fault::EStop {
+                at_depth_mm: 0.0,
+                release_after_ns: 16 * MS,
+            },
+        ];
+        let mut s = scenario(faults.clone());
+        let mut state = FaultState::new(&faults);
+        assert_eq!(state.arm_at_depth(0, 1.0).len(), 2, "the two depth faults fire");
+        assert!(state.arm_at_depth(8 * MS, 2.0).is_empty(), "once");
+        let mut f = Faulty {
+            inner: &mut s.dev,
+            state: &mut state,
+        };
+        // The first image is lost, the second arrives.
+        for id in [1, 2] {
+            let req = ImageRequest {
+                request_id: id,
+                view: 0,
+                kind: ImageKind::Spine,
+            };
+            f.request_image(0, &req).expect("sim");
+        }
+        let img = f.poll_image(IMAGE_LATENCY_NS).expect("sim").expect("the second image");
+        assert_eq!(img.arrived.request_id, 2);
+        assert!(f.poll_image(IMAGE_LATENCY_NS).expect("sim").is_none());
+        // The e-stop: reported and commands refused while pressed, then normal.
+        f.command_joint_velocity(0, &[0.1; 6], 100 * MS).expect("sim");
+        let r = Robot::poll_state(&mut f, 0).expect("sim").expect("due");
+        assert_eq!((r.mode, r.qd), (RobotMode::EmergencyStop, [0.0; 6]));
+        f.command_joint_velocity(8 * MS, &[0.1; 6], 100 * MS).expect("sim");
+        let r = Robot::poll_state(&mut f, 8 * MS).expect("sim").expect("due");
+        assert_eq!((r.mode, r.qd), (RobotMode::EmergencyStop, [0.0; 6]));
+        let r = Robot::poll_state(&mut f, 16 * MS).expect("sim").expect("due");
+        assert_eq!((r.mode, r.qd), (RobotMode::Normal, [0.0; 6]), "released, still stopped");
+        // The force spike, then the load cell again.
+        let r = Injector::poll_state(&mut f, 5 * MS).expect("sim").expect("due");
+        assert_eq!(r.force_n, 30.0);
+        let r = Injector::poll_state(&mut f, 25 * MS).expect("sim").expect("due");
+        assert_eq!(r.force_n, 0.0, "no needle in tissue: the load cell reads 0");
+        assert!(state.clear_since(121 * MS, 100 * MS) && !state.clear_since(120 * MS, 100 * MS));
+        assert_eq!(state.records.len(), 3);
     }
 }
