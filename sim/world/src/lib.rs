@@ -20,6 +20,6 @@ pub mod pipeline;
 pub mod world;
 
 pub use world::{
-    Fault, Input, ObjectError, Observations, OperatingRoom, OrSettings, RegistrationReport, RegistrationSource,
-    RunOutcome, Scenario, ScenarioConfig, StepSink, TargetOutcome, TrueChain, true_chain,
+    ErrorBudget, Fault, Input, ObjectError, Observations, OperatingRoom, OrSettings, RegistrationReport,
+    RegistrationSource, RunOutcome, Scenario, ScenarioConfig, StepSink, TargetOutcome, TrueChain, true_chain,
 };

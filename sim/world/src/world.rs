@@ -115,6 +115,52 @@ pub struct TargetOutcome {
     pub max_lateral_mm: f64,
     /// Whether the true tip lay in the safety zone.
     pub in_zone: bool,
+    /// The achieved needle tip in the plan's CT frame (LPS mm): the true tip mapped by the true
+    /// pose of the target's vertebra, as a post-operative CT registered vertebra by vertebra to
+    /// the pre-operative one would give it.
+    pub tip_ct: [f64; 3],
+    /// A point on the achieved needle's shaft, the needle length behind the tip (its hub), in
+    /// the same frame.
+    pub base_ct: [f64; 3],
+    /// Where the tip error came from ([`ErrorBudget`]).
+    pub budget: ErrorBudget,
+}
+
+/// The tip error of one insertion split by its sources, measured in the world against ground
+/// truth when the insertion completed (nothing of it reaches the controller). With `P` the true
+/// target, `B` the target the controller believed (the plan's target through the registration
+/// it held), `Ĉ` the tip the controller's calibration puts at the true device-marker pose (as a
+/// noise-free tracker would show it) and `T` the true tip, the three vectors (`SF`, mm)
+///
+/// * registration `B − P`: the registered vs the true pose of the target's vertebra, at the
+///   target;
+/// * calibration `T − Ĉ`: the controller's marker → tip calibration vs the true chain, at the tip;
+/// * control `Ĉ − B`: where the controller put its (noise-free) tip vs the target it believed;
+///   it holds tracker noise, filtering and the closed loop's residual;
+///
+/// sum exactly to the tip error vector `T − P`.
+#[derive(Copy, Clone, Debug, PartialEq, Default)]
+pub struct ErrorBudget {
+    /// `B − P` (mm, `SF`).
+    pub registration: [f64; 3],
+    /// `T − Ĉ` (mm, `SF`).
+    pub calibration: [f64; 3],
+    /// `Ĉ − B` (mm, `SF`).
+    pub control: [f64; 3],
+    /// Angle between the believed and the true planned line (deg).
+    pub registration_deg: f64,
+    /// Angle between the needle axis the calibration implies and the true one (deg).
+    pub calibration_deg: f64,
+    /// Angle between the calibration's needle axis and the believed line (deg).
+    pub control_deg: f64,
+}
+
+impl ErrorBudget {
+    /// The tip error vector `T − P`: the sum of the three parts (mm, `SF`).
+    #[must_use]
+    pub fn total(&self) -> [f64; 3] {
+        [0, 1, 2].map(|k| self.registration[k] + self.calibration[k] + self.control[k])
+    }
 }
 
 /// The result of a run.
@@ -664,6 +710,8 @@ impl Scenario {
         let mut moved_while_stale = false;
         let mut hold_since: Option<u64> = None;
         let mut dropout_started = None;
+        // The line the controller last worked on (read from it, never written back).
+        let mut believed_line: Option<(u8, Line<PatientRef>)> = None;
         let wall_start = std::time::Instant::now();
         loop {
             // The earliest of: robot tick, tracker arrival, injector tick, pending, timeout.
@@ -701,7 +749,8 @@ impl Scenario {
 
                 // Ground-truth bookkeeping.
                 let phase = self.controller.phase().kind();
-                if let Some((t, _)) = self.controller.active_geometry() {
+                if let Some((t, g)) = self.controller.active_geometry() {
+                    believed_line = Some((t, g.line));
                     let line = self.true_line(usize::from(t));
                     let tip = self.true_tip_sf().origin();
                     let depth = line.depth_of(&tip);
@@ -787,15 +836,28 @@ impl Scenario {
                 let line = self.true_line(usize::from(t));
                 let tip = self.true_tip_sf();
                 let axis = tip.rotation() * Vector3::z();
-                let zone = self.plan.targets[usize::from(t)]
-                    .zone
-                    .transformed(&self.true_sf_from_ct_of(usize::from(t)));
+                let sf_from_ct = self.true_sf_from_ct_of(usize::from(t));
+                let zone = self.plan.targets[usize::from(t)].zone.transformed(&sf_from_ct);
+                let believed = self
+                    .controller
+                    .active_geometry()
+                    .filter(|(g, _)| *g == t)
+                    .map(|(_, g)| g.line)
+                    .or_else(|| believed_line.filter(|(g, _)| *g == t).map(|(_, l)| l));
+                let budget = self.error_budget(&line, believed.as_ref());
+                let ct_from_sf = sf_from_ct.inverse();
+                let tip_ct = ct_from_sf * tip.origin();
+                let length = self.plan.targets[usize::from(t)].needle_length_mm;
+                let base_ct = ct_from_sf * Point::<PatientRef>::from(tip.origin().coords - axis * length);
                 outcome_targets.push(TargetOutcome {
                     target: t,
                     tip_error_mm: tip.origin().distance(&line.target),
                     axis_error_deg: axis.angle(&line.direction().u).to_degrees(),
                     max_lateral_mm: max_lateral,
                     in_zone: zone.signed_depth(&tip.origin()) <= 0.0,
+                    tip_ct: tip_ct.to_array(),
+                    base_ct: base_ct.to_array(),
+                    budget,
                 });
                 max_lateral = 0.0;
                 // The needle stays in the patient; the injector re-arms with a new needle.
@@ -835,6 +897,35 @@ impl Scenario {
             end_time_ns: now,
             dropout_started_ns: dropout_started,
             registration: self.or.as_ref().and_then(|o| o.report.clone()),
+        }
+    }
+
+    /// The tip error's sources now ([`ErrorBudget`]) for the true planned line `truth` and the
+    /// line the controller believed (`None`: its geometry was gone, the registration part is
+    /// then taken as zero and the control part holds it).
+    fn error_budget(&self, truth: &Line<PatientRef>, believed: Option<&Line<PatientRef>>) -> ErrorBudget {
+        let believed = believed.copied().unwrap_or(*truth);
+        let tip = self.true_tip_sf();
+        let sf_from_marker = self.rb_from_sf.inverse() * self.true_kin.forward(&self.q) * self.flange_from_marker;
+        let cal_tip = match self.controller.config().calibration.marker_from_tip.validate() {
+            Ok(m) => sf_from_marker * m,
+            Err(_) => tip,
+        };
+        let v = |a: &Point<PatientRef>, b: &Point<PatientRef>| {
+            let d = a.coords.coords - b.coords.coords;
+            [d.x, d.y, d.z]
+        };
+        let (p, b, c, t) = (truth.target, believed.target, cal_tip.origin(), tip.origin());
+        let axis_true = tip.rotation() * Vector3::z();
+        let axis_cal = cal_tip.rotation() * Vector3::z();
+        let (dir_true, dir_believed) = (truth.direction().u.into_inner(), believed.direction().u.into_inner());
+        ErrorBudget {
+            registration: v(&b, &p),
+            calibration: v(&t, &c),
+            control: v(&c, &b),
+            registration_deg: dir_believed.angle(&dir_true).to_degrees(),
+            calibration_deg: axis_true.angle(&axis_cal).to_degrees(),
+            control_deg: axis_cal.angle(&dir_believed).to_degrees(),
         }
     }
 

@@ -1,0 +1,76 @@
+//! The achieved needles and the error budget of `RunOutcome` (issue 7, items 5 and 7): the three
+//! parts sum to the tip error, a calibration error shows up as the calibration part, and the
+//! achieved points in the CT frame reproduce the true tip error.
+
+use foramen_controller::PhaseKind;
+use foramen_geometry::{DeviceMarker, NeedleTip, Pose};
+use foramen_sim::{Scenario, ScenarioConfig, true_chain};
+use nalgebra::Vector3;
+
+fn norm(v: [f64; 3]) -> f64 {
+    (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
+}
+
+fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
+    norm([a[0] - b[0], a[1] - b[1], a[2] - b[2]])
+}
+
+#[test]
+fn budget_parts_sum_to_the_tip_error_and_the_achieved_points_reproduce_it() {
+    let mut s = Scenario::new(ScenarioConfig {
+        seed: 4,
+        ..ScenarioConfig::default()
+    });
+    let o = s.run();
+    assert_eq!(o.final_phase, PhaseKind::Done);
+    assert_eq!(o.targets.len(), s.plan().targets.len());
+    for t in &o.targets {
+        let b = &t.budget;
+        assert!(
+            (norm(b.total()) - t.tip_error_mm).abs() < 1e-9,
+            "target {}: parts sum to {} mm, tip error {} mm",
+            t.target,
+            norm(b.total()),
+            t.tip_error_mm
+        );
+        // A perfect registration and the exact calibration: the control part is all of it.
+        assert!(norm(b.registration) < 1e-9, "{b:?}");
+        assert!(norm(b.calibration) < 1e-9, "{b:?}");
+        let plan = &s.plan().targets[usize::from(t.target)];
+        let target = plan.line.target.to_array();
+        assert!((dist(t.tip_ct, target) - t.tip_error_mm).abs() < 1e-9);
+        assert!((dist(t.tip_ct, t.base_ct) - plan.needle_length_mm).abs() < 1e-9);
+        // The base lies behind the tip, on the entry's side.
+        let entry = plan.line.entry.to_array();
+        assert!(dist(t.base_ct, entry) < dist(t.tip_ct, entry) + plan.needle_length_mm);
+        assert!(dist(t.base_ct, target) > dist(t.tip_ct, target));
+    }
+}
+
+#[test]
+fn a_calibration_error_is_booked_as_calibration() {
+    let truth = true_chain();
+    let mut cal = truth.calibration();
+    // The controller believes the tip 1.5 mm further along the marker's x than it is.
+    let m = cal.marker_from_tip.validate().expect("valid");
+    let off: Pose<DeviceMarker, NeedleTip> =
+        Pose::from_parts(m.translation() + Vector3::new(1.5, 0.0, 0.0), m.rotation());
+    cal.marker_from_tip = off.to_raw();
+    let mut s = Scenario::new(ScenarioConfig {
+        seed: 2,
+        calibration: Some(cal),
+        ..ScenarioConfig::default()
+    });
+    let o = s.run();
+    assert_eq!(o.final_phase, PhaseKind::Done);
+    assert!(!o.targets.is_empty());
+    for t in &o.targets {
+        let b = &t.budget;
+        assert!((norm(b.calibration) - 1.5).abs() < 1e-6, "{b:?}");
+        assert!(norm(b.registration) < 1e-9, "{b:?}");
+        // The closed loop put the believed tip on the line: the true tip is ~1.5 mm off.
+        assert!(norm(b.control) < 0.3, "{b:?}");
+        assert!(t.tip_error_mm > 1.2 && t.tip_error_mm < 1.8, "{t:?}");
+        assert!((norm(b.total()) - t.tip_error_mm).abs() < 1e-9);
+    }
+}
