@@ -10,6 +10,7 @@ mod evaluate_cmd;
 mod peak_memory;
 mod plan_cmd;
 mod register_cmd;
+mod report;
 mod study_cmd;
 
 use std::process::ExitCode;
@@ -179,6 +180,14 @@ struct SimulateArgs {
     /// Do not write a log.
     #[arg(long)]
     no_log: bool,
+    /// Write the report (report.md, report.html with pictures, plan.json, achieved.json,
+    /// evaluation.csv) here; with `--runs N` one folder per seed (`seed-S`) and summary.md.
+    /// Default: next to the log, `NAME-report` for `--log NAME.mcap`.
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// Do not write a report (the evaluation is still printed and checked).
+    #[arg(long)]
+    no_report: bool,
     /// Run at most this many times faster than real time (default: as fast as possible).
     #[arg(long)]
     pace: Option<f64>,
@@ -532,6 +541,36 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
     } else {
         None
     };
+    let report_dir = args.report.clone().unwrap_or_else(|| {
+        let stem = args.log.file_stem().and_then(|s| s.to_str()).unwrap_or("procedure");
+        args.log.with_file_name(format!("{stem}-report"))
+    });
+    // The plan file the procedure is evaluated against, and the CT behind it (pictures).
+    let (pipeline_plan, ct) = match &pipeline {
+        Some((_, assets)) => match foramen_planning::PlanFile::load(&args.plan) {
+            Ok(p) => {
+                let ct_path = assets.anatomy.dir.join(&p.ct.file);
+                let ct = if args.no_report {
+                    None
+                } else {
+                    match foramen_imaging::nifti::read_nifti(&ct_path) {
+                        Ok(v) => Some(v),
+                        Err(e) => {
+                            eprintln!("error: {}: {e}", ct_path.display());
+                            return ExitCode::FAILURE;
+                        }
+                    }
+                };
+                (Some(p), ct)
+            }
+            Err(e) => {
+                eprintln!("error: {e}");
+                return ExitCode::FAILURE;
+            }
+        },
+        None => (None, None),
+    };
+    let mut summary = report::RunsSummary::default();
     for k in 0..args.runs {
         let seed = args.seed + u64::from(k);
         let mut cfg = scenario_config(args, seed);
@@ -624,8 +663,67 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
                     .join(", ")
             );
         }
+        let mut log = None;
         if let Some(sink) = scenario.sink.take() {
-            all_ok &= finish_log(sink, &path);
+            let exact = finish_log(sink, &path);
+            all_ok &= exact;
+            log = Some((path.clone(), exact));
+        }
+        let plan_file = match &pipeline_plan {
+            Some(p) => Ok(p.clone()),
+            None => report::plan_file_of(scenario.plan(), cfg.robot),
+        };
+        let post_op = plan_file
+            .as_ref()
+            .map_err(Clone::clone)
+            .and_then(|f| report::post_op(&outcome, scenario.plan(), f));
+        let (plan_file, post_op) = match (plan_file, post_op) {
+            (Ok(f), Ok(p)) => (f, p),
+            (Err(e), _) | (_, Err(e)) => {
+                eprintln!("error: post-operative evaluation: {e}");
+                return ExitCode::FAILURE;
+            }
+        };
+        match &post_op.evaluation {
+            Some(ev) => outln!("post-operative evaluation: {}", ev.summary()),
+            None => outln!("post-operative evaluation: no insertion completed"),
+        }
+        let completed =
+            outcome.final_phase == PhaseKind::Done && outcome.targets.len() == scenario.plan().targets.len();
+        summary.add(post_op.evaluation.as_ref(), completed, scenario.plan().targets.len());
+        summary.add_budgets(&outcome);
+        if !args.no_report {
+            let dir = if args.runs > 1 {
+                report_dir.join(format!("seed-{seed}"))
+            } else {
+                report_dir.clone()
+            };
+            let r = report::RunReport {
+                outcome: &outcome,
+                plan: scenario.plan(),
+                plan_file: &plan_file,
+                post_op: &post_op,
+                registration: match args.registration {
+                    RegistrationArg::Perfect => "perfect (the true poses)",
+                    RegistrationArg::Pipeline => "the pipeline on simulated X-rays",
+                },
+                calibration: calibrate_cmd::describe_procedure_calibration(calibration.as_ref()),
+                wall_s: elapsed.as_secs_f64(),
+                or: scenario.operating_room(),
+                ct: ct.as_ref(),
+                log,
+            };
+            match report::write_run_report(&dir, &r) {
+                Ok(_) => outln!(
+                    "report: {} and {}",
+                    dir.join("report.md").display(),
+                    dir.join("report.html").display()
+                ),
+                Err(e) => {
+                    eprintln!("error: report: {e}");
+                    return ExitCode::FAILURE;
+                }
+            }
         }
         errors.extend(outcome.targets.iter().map(|t| t.tip_error_mm));
         let expected = if args.fault == Some(FaultArg::BadRegistration) {
@@ -646,6 +744,26 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
             mean,
             max
         );
+    }
+    // The targets over the seeded procedures (not for an injected fault, whose run is
+    // meant to stop short).
+    if args.fault.is_none() {
+        let table = summary.to_markdown();
+        outln!("\n{table}");
+        if !summary.passes() {
+            outln!("targets: FAIL");
+            all_ok = false;
+        } else {
+            outln!("targets: PASS");
+        }
+        if args.runs > 1 && !args.no_report {
+            let p = report_dir.join("summary.md");
+            let text = format!("# Foramen simulated procedures: summary\n\n{table}");
+            if let Err(e) = std::fs::create_dir_all(&report_dir).and_then(|()| std::fs::write(&p, text)) {
+                eprintln!("error: {}: {e}", p.display());
+                all_ok = false;
+            }
+        }
     }
     if all_ok { ExitCode::SUCCESS } else { ExitCode::FAILURE }
 }

@@ -665,7 +665,7 @@ fn rescore(l: &Loaded, result: &Path, truth: &Path, out: Option<&Path>) -> Resul
 
 /// Writes the X-ray (contrast-stretched, bright = attenuating) with each object's outline (the
 /// strong edges of its DRR) in its colour, as an 8-bit RGB PNG.
-fn write_overlay(
+pub(crate) fn write_overlay(
     path: &Path,
     img: &Image,
     g: &foramen_imaging::camera::CarmGeometry,

@@ -134,6 +134,8 @@ pub struct OperatingRoom {
     pub stage_seconds: Vec<(&'static str, f64)>,
     /// Its final runs: name, stop reason, mean cost per view.
     pub finals: Vec<(String, foramen_registration::cmaes::StopReason, Vec<f64>)>,
+    /// The last registration's full output (for the report's overlays; never fed back).
+    pub output: Option<crate::pipeline::PipelineOutput>,
 }
 
 impl OperatingRoom {
@@ -141,6 +143,12 @@ impl OperatingRoom {
     #[must_use]
     pub fn settings(&self) -> &OrSettings {
         &self.settings
+    }
+
+    /// The CT, its vertebrae and the device model the OR renders.
+    #[must_use]
+    pub fn assets(&self) -> &PipelineAssets {
+        &self.assets
     }
 }
 
@@ -294,6 +302,7 @@ impl Scenario {
             wall_s: 0.0,
             stage_seconds: Vec::new(),
             finals: Vec::new(),
+            output: None,
         }));
         Ok(s)
     }
@@ -502,6 +511,7 @@ impl Scenario {
         let wall_s = wall.elapsed().as_secs_f64();
         let mut stages = Vec::new();
         let mut finals = Vec::new();
+        let mut output = None;
         let report = match outcome {
             Ok(out) => {
                 let r = self.score(request_id, &out);
@@ -510,9 +520,10 @@ impl Scenario {
                 if let Some(or) = self.or.as_ref() {
                     self.pending.push((
                         now + or.settings.latency_ns,
-                        Pending::Registration(Box::new(out.result)),
+                        Pending::Registration(Box::new(out.result.clone())),
                     ));
                 }
+                output = Some(out);
                 r
             }
             Err(e) => RegistrationReport {
@@ -530,6 +541,7 @@ impl Scenario {
             or.wall_s = wall_s;
             or.stage_seconds = stages;
             or.finals = finals;
+            or.output = output;
         }
     }
 

@@ -1,0 +1,86 @@
+//! The reduced CI check of issue 7's targets and the report of `foramen simulate`: three seeded
+//! procedures (perfect registration, the simulated calibration) must meet the targets (tip
+//! error ≤ 2.0 mm mean and ≤ 4.0 mm max, orientation ≤ 1.5° mean, every tip in its zone, every
+//! procedure completed; the exit status fails otherwise), and each seed's report must hold the
+//! files it promises, with an achieved-points file that `foramen evaluate` scores exactly as the
+//! procedure printed. The full figure is `foramen simulate --runs 50` (docs/simulation.md).
+
+use std::path::PathBuf;
+use std::process::Command;
+
+const BIN: &str = env!("CARGO_BIN_EXE_foramen");
+
+#[test]
+fn three_seeded_procedures_meet_the_targets_and_their_reports_reproduce() {
+    let dir = std::env::temp_dir().join(format!("foramen-simulate-report-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let rep = dir.join("rep");
+    let o = Command::new(BIN)
+        .args(["simulate", "--runs", "3", "--seed", "1", "--no-log", "--report"])
+        .arg(&rep)
+        .output()
+        .expect("run foramen simulate");
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "foramen simulate --runs 3 failed:\n{out}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(out.contains("targets: PASS"), "{out}");
+    for what in [
+        "tip error, mean",
+        "tip error, max",
+        "orientation error",
+        "inside their zones",
+        "completed",
+    ] {
+        let line = out
+            .lines()
+            .find(|l| l.starts_with("| ") && l.contains(what))
+            .unwrap_or_else(|| panic!("no {what} line:\n{out}"));
+        assert!(line.ends_with("| PASS |"), "{line}");
+    }
+    let summary = std::fs::read_to_string(rep.join("summary.md")).expect("summary.md");
+    assert!(summary.contains("3 procedures, 6 insertions evaluated"), "{summary}");
+    let printed: Vec<&str> = out
+        .lines()
+        .filter_map(|l| l.strip_prefix("post-operative evaluation: "))
+        .collect();
+    assert_eq!(printed.len(), 3, "{out}");
+    for (k, seed) in [1, 2, 3].into_iter().enumerate() {
+        let d: PathBuf = rep.join(format!("seed-{seed}"));
+        for f in [
+            "report.md",
+            "report.html",
+            "plan.json",
+            "achieved.json",
+            "evaluation.csv",
+            "projection-ap.png",
+            "projection-lateral.png",
+        ] {
+            assert!(d.join(f).is_file(), "seed {seed}: no {f}");
+        }
+        let html = std::fs::read_to_string(d.join("report.html")).unwrap();
+        assert_eq!(
+            html.matches("data:image/png;base64,").count(),
+            2,
+            "two embedded pictures"
+        );
+        let md = std::fs::read_to_string(d.join("report.md")).unwrap();
+        assert!(md.contains("## Error budget") && md.contains("| L1/L2 left |"), "{md}");
+        // `foramen evaluate` on the written files gives the printed evaluation.
+        let e = Command::new(BIN)
+            .arg("evaluate")
+            .arg(d.join("plan.json"))
+            .arg("--achieved")
+            .arg(d.join("achieved.json"))
+            .output()
+            .expect("run foramen evaluate");
+        let eout = String::from_utf8_lossy(&e.stdout);
+        assert!(e.status.success(), "{eout}");
+        let last = eout.lines().last().unwrap_or_default();
+        assert_eq!(last, printed[k], "seed {seed}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
