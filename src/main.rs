@@ -547,22 +547,8 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
     });
     // The plan file the procedure is evaluated against, and the CT behind it (pictures).
     let (pipeline_plan, ct) = match &pipeline {
-        Some((_, assets)) => match foramen_planning::PlanFile::load(&args.plan) {
-            Ok(p) => {
-                let ct_path = assets.anatomy.dir.join(&p.ct.file);
-                let ct = if args.no_report {
-                    None
-                } else {
-                    match foramen_imaging::nifti::read_nifti(&ct_path) {
-                        Ok(v) => Some(v),
-                        Err(e) => {
-                            eprintln!("error: {}: {e}", ct_path.display());
-                            return ExitCode::FAILURE;
-                        }
-                    }
-                };
-                (Some(p), ct)
-            }
+        Some((_, assets)) => match report::load_plan_and_ct(&args.plan, &assets.anatomy.dir, !args.no_report) {
+            Ok((p, ct)) => (Some(p), ct),
             Err(e) => {
                 eprintln!("error: {e}");
                 return ExitCode::FAILURE;

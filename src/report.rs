@@ -120,6 +120,21 @@ pub fn plan_file_of(plan: &Plan, robot: RobotModel) -> Result<PlanFile, String> 
     Ok(plan)
 }
 
+/// The plan file at `plan` and, with `with_ct`, the CT it names in `ct_dir` (for the pictures).
+///
+/// # Errors
+/// The plan's or the CT's message, naming the file.
+pub fn load_plan_and_ct(plan: &Path, ct_dir: &Path, with_ct: bool) -> Result<(PlanFile, Option<Volume>), String> {
+    let p = PlanFile::load(plan).map_err(|e| e.to_string())?;
+    let ct = if with_ct {
+        let path = ct_dir.join(&p.ct.file);
+        Some(foramen_imaging::nifti::read_nifti(&path).map_err(|e| format!("{}: {e}", path.display()))?)
+    } else {
+        None
+    };
+    Ok((p, ct))
+}
+
 /// The achieved-points file of a run: one entry per completed insertion, labelled by the plan.
 #[must_use]
 pub fn achieved_of(outcome: &RunOutcome, plan: &Plan) -> Achieved {
