@@ -24,7 +24,7 @@ pub mod pipeline;
 pub mod world;
 
 pub use world::{
-    ExpectedEnd, Fault, FaultRecord, FaultScenario, FaultState, Faulty, Input, ObjectError, Observations,
+    ErrorBudget, ExpectedEnd, Fault, FaultRecord, FaultScenario, FaultState, Faulty, Input, ObjectError, Observations,
     OperatingRoom, OrSettings, RegistrationReport, RegistrationSource, RunOutcome, Scenario, ScenarioConfig,
     SimDevices, StepSink, TargetOutcome, TrueChain, true_chain,
 };
