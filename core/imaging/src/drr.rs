@@ -983,6 +983,15 @@ struct Ray {
     n: usize,
 }
 
+impl Ray {
+    /// A ray of no samples (a placeholder).
+    const EMPTY: Self = Self {
+        pos: [0; 3],
+        delta: [0; 3],
+        n: 0,
+    };
+}
+
 /// Adds the object's line integrals (`step ·` the march) to `out` (pixels whose rays are
 /// `rays(0..out.len())`): in pairs of rays for dense grids, one ray at a time with empty-space
 /// skipping for sparse ones.
@@ -997,7 +1006,9 @@ fn march_row<R: Rows>(rows: R, o: &Object<'_>, rays: impl Fn(usize) -> Option<Pi
     // A power of two in the normal range (its reciprocal is exact).
     let step_pow2 = step.is_normal() && (1.0 / step).is_normal() && step.to_bits() & ((1 << 52) - 1) == 0;
     let mut setups = [None; CHUNK];
-    let mut pending: Option<(usize, Ray)> = None;
+    // Dense grids: rays waiting to be marched four at a time (their pixels and rays).
+    let mut pending: [(usize, Ray); TILE] = [(0, Ray::EMPTY); TILE];
+    let mut waiting = 0;
     let mut c0 = 0;
     while c0 < out.len() {
         let len = CHUNK.min(out.len() - c0);
@@ -1024,18 +1035,26 @@ fn march_row<R: Rows>(rows: R, o: &Object<'_>, rays: impl Fn(usize) -> Option<Pi
                 }
                 continue;
             }
-            match pending.take() {
-                None => pending = Some((u, ray)),
-                Some((u_first, first)) => {
-                    let (s0, s1) = march_pair(rows, data, &first, &ray);
-                    add(&mut out[u_first], s0);
-                    add(&mut out[u], s1);
-                }
+            pending[waiting] = (u, ray);
+            waiting += 1;
+            if waiting == TILE {
+                waiting = 0;
+                march_tile(rows, data, &pending, |u, s| add(&mut out[u], s));
             }
         }
         c0 += len;
     }
-    if let Some((u, ray)) = pending {
+    // The last rays of the row: groups of four, then one to three.
+    let full = waiting / 4 * 4;
+    march_tile(rows, data, &pending[..full], |u, s| add(&mut out[u], s));
+    let rest = &pending[full..waiting];
+    if let [(ua, a), (ub, b), ..] = rest {
+        let (sa, sb) = march_pair(rows, data, a, b);
+        add(&mut out[*ua], sa);
+        add(&mut out[*ub], sb);
+    }
+    if rest.len() % 2 == 1 {
+        let (u, ray) = rest[rest.len() - 1];
         add(&mut out[u], march_one(rows, data, ray.pos, ray.delta, ray.n, 0.0));
     }
 }
@@ -1164,6 +1183,99 @@ fn march_pair<R: Rows>(rows: R, data: &[f32], a: &Ray, b: &Ray) -> (f64, f64) {
         march_one(rows, data, pa, da, a.n - m, sa),
         march_one(rows, data, pb, db, b.n - m, sb),
     )
+}
+
+/// Rays marched together in a tile (sixteen groups of four), in chunks of
+/// [`TILE_SAMPLES`] samples: each group's chunk reads few enough cache lines that the next
+/// group, whose rays are the neighbours of its own, finds them in L1.
+const TILE: usize = 64;
+
+/// Samples per group and chunk of a tile.
+const TILE_SAMPLES: usize = 32;
+
+/// Four rays in lockstep: positions, increments and sums lane by lane (struct of arrays, so
+/// that the compiler can do the arithmetic in vector registers: the same operations on every
+/// lane, so the same bits).
+#[derive(Copy, Clone)]
+struct Quad {
+    /// `p[axis][lane]`, 32.32 fixed point.
+    p: [[i64; 4]; 3],
+    /// `d[axis][lane]`.
+    d: [[i64; 4]; 3],
+    /// The lanes' sums.
+    sum: [f64; 4],
+}
+
+impl Quad {
+    fn new(rays: [&Ray; 4]) -> Self {
+        Self {
+            p: core::array::from_fn(|ax| core::array::from_fn(|l| rays[l].pos[ax])),
+            d: core::array::from_fn(|ax| core::array::from_fn(|l| rays[l].delta[ax])),
+            sum: [0.0; 4],
+        }
+    }
+
+    /// The next `k` samples of every lane (each lane's `march_one` of them).
+    #[inline(always)]
+    fn run<R: Rows>(&mut self, rows: R, data: &[f32], k: usize) {
+        let (mut p, d, mut sum) = (self.p, self.d, self.sum);
+        for _ in 0..k {
+            let base: [usize; 4] = core::array::from_fn(|l| cell(rows, [p[0][l], p[1][l], p[2][l]]));
+            let f: [[f32; 4]; 3] = core::array::from_fn(|ax| core::array::from_fn(|l| (p[ax][l] as u32) as f32 * FRAC));
+            // `w[l][r]`: lane `l`'s x-pair of row `r` (00, 10, 01, 11).
+            let w: [[[f32; 2]; 4]; 4] = core::array::from_fn(|l| rows.pairs(data, base[l]));
+            let c: [[f32; 4]; 4] =
+                core::array::from_fn(|r| core::array::from_fn(|l| w[l][r][0] + f[0][l] * (w[l][r][1] - w[l][r][0])));
+            let c0: [f32; 4] = core::array::from_fn(|l| c[0][l] + f[1][l] * (c[1][l] - c[0][l]));
+            let c1: [f32; 4] = core::array::from_fn(|l| c[2][l] + f[1][l] * (c[3][l] - c[2][l]));
+            for l in 0..4 {
+                sum[l] += f64::from(c0[l] + f[2][l] * (c1[l] - c0[l]));
+            }
+            for ax in 0..3 {
+                for l in 0..4 {
+                    p[ax][l] += d[ax][l];
+                }
+            }
+        }
+        (self.p, self.sum) = (p, sum);
+    }
+}
+
+/// The marches of `rays` (a multiple of four, at most [`TILE`]): in groups of four
+/// neighbours, each group in lockstep over its rays' common length, the groups taken in turn
+/// chunk by chunk ([`TILE_SAMPLES`] samples), then each ray's remaining samples on its own.
+/// Every ray's samples are summed in its own order, so `done(i, sum)` receives exactly
+/// `march_one` of ray `i`.
+#[inline(always)]
+fn march_tile<R: Rows>(rows: R, data: &[f32], rays: &[(usize, Ray)], mut done: impl FnMut(usize, f64)) {
+    let mut quads = [Quad {
+        p: [[0; 4]; 3],
+        d: [[0; 4]; 3],
+        sum: [0.0; 4],
+    }; TILE / 4];
+    let mut common = [0usize; TILE / 4];
+    let groups = rays.len() / 4;
+    for (g, group) in rays.chunks_exact(4).enumerate() {
+        quads[g] = Quad::new(core::array::from_fn(|l| &group[l].1));
+        common[g] = group.iter().map(|(_, r)| r.n).min().unwrap_or(0);
+    }
+    let longest = common[..groups].iter().copied().max().unwrap_or(0);
+    let mut s = 0;
+    while s < longest {
+        for (q, &m) in quads[..groups].iter_mut().zip(&common) {
+            if m > s {
+                q.run(rows, data, TILE_SAMPLES.min(m - s));
+            }
+        }
+        s += TILE_SAMPLES;
+    }
+    for (g, group) in rays.chunks_exact(4).enumerate() {
+        let q = &quads[g];
+        for (l, (i, r)) in group.iter().enumerate() {
+            let p = [q.p[0][l], q.p[1][l], q.p[2][l]];
+            done(*i, march_one(rows, data, p, r.delta, r.n - common[g], q.sum[l]));
+        }
+    }
 }
 
 /// The samples `s0..=s1` of `ray` outside which no sample is in a live cell (`None`: no
