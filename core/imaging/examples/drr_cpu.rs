@@ -5,13 +5,16 @@
 //! checksums (FNV-1a over every pixel's bits, over several poses) show that a change of the
 //! renderer left its output bit-identical.
 //!
-//! `FORAMEN_CT_DIR=… cargo run --release -p foramen-imaging --example drr_cpu [full|vertebra]`
+//! `FORAMEN_CT_DIR=… cargo run --release -p foramen-imaging --example drr_cpu [CASE]` (cases
+//! `ct_full_384`, `ct_vertebra_384`, `ct_batch_20x2x3_359`, `device_oblique_384`; an argument
+//! runs those whose name contains it)
 
 use std::hint::black_box;
 use std::path::{Path, PathBuf};
 
-use foramen_geometry::{Carm, Ct, Point, Pose};
-use foramen_imaging::drr::{DrrObject, DrrSettings, PreparedVolume, render};
+use foramen_geometry::{Carm, Ct, Device, Point, Pose};
+use foramen_imaging::device::{DeviceDesign, RasterSettings};
+use foramen_imaging::drr::{DrrObject, DrrRequest, DrrSettings, PreparedVolume, render, render_batch};
 use foramen_imaging::labels::{HuToMu, LabelTable, LabelVolume, extract_objects};
 use foramen_imaging::nifti::read_nifti;
 use foramen_imaging::{CarmGeometry, Image, Volume};
@@ -49,6 +52,29 @@ fn ap(centre: Vector3<f64>, yaw: f64, tilt: f64) -> Pose<Carm, Ct> {
         * UnitQuaternion::from_rotation_matrix(&m)
         * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw);
     Pose::from_parts(Vector3::new(0.0, 0.0, 600.0) - r * centre, r)
+}
+
+/// A small deterministic perturbation of `pose` about `pivot` (CT, mm): rotation up to 2°,
+/// translation up to 2 mm per axis, from the integers `(i, o)` (as in `benches/drr.rs`).
+fn perturbed(pose: Pose<Carm, Ct>, pivot: Vector3<f64>, i: usize, o: usize) -> Pose<Carm, Ct> {
+    let h = |a: usize| ((((i * 7 + o * 13 + a * 29) * 2_654_435_761) % 1000) as f64 / 500.0) - 1.0;
+    let axis = nalgebra::Unit::new_normalize(Vector3::new(h(0) + 0.01, h(1), h(2)));
+    let r = UnitQuaternion::from_axis_angle(&axis, 2f64.to_radians() * h(3));
+    let shift = Vector3::new(h(4), h(5), h(6)) * 2.0;
+    let ct_move: Pose<Ct, Ct> = Pose::from_parts(pivot + shift - r * pivot, r);
+    pose * ct_move
+}
+
+/// Times `n` calls of `f` on this thread: "X ms cpu/call".
+fn cpu_per_call(n: u32, f: &dyn Fn()) -> String {
+    let t0 = thread_cpu_s();
+    for _ in 0..n {
+        f();
+    }
+    match (t0, thread_cpu_s()) {
+        (Some(a), Some(b)) => format!("{:.3} ms cpu/call ({n} calls)", (b - a) / f64::from(n) * 1e3),
+        _ => "unavailable (no /proc/thread-self/stat)".to_owned(),
+    }
 }
 
 /// FNV-1a over the pixels' bits.
@@ -103,19 +129,78 @@ fn main() {
                 .map(|&(yaw, tilt)| render(&g, &[DrrObject::new(vol, ap(centre, yaw, tilt))], &s))
                 .collect();
             let objects = [DrrObject::prepared(prepared, ap(centre, 0.0, 0.0))];
-            let t0 = thread_cpu_s();
-            for _ in 0..n {
+            let cpu = cpu_per_call(n, &|| {
                 black_box(render(&g, black_box(&objects), &s));
-            }
-            let cpu = match (t0, thread_cpu_s()) {
-                (Some(a), Some(b)) => format!("{:.3} ms cpu/render (AP, {n} renders)", (b - a) / f64::from(n) * 1e3),
-                _ => "unavailable (no /proc/thread-self/stat)".to_owned(),
-            };
+            });
             println!(
                 "{name}: {cpu}; checksum prepared {:016x} plain {:016x}",
                 checksum(&images),
                 checksum(&plain)
             );
+        }
+        if "ct_batch_20x2x3_359".contains(&only) {
+            // λ = 20 poses × 2 views × T12, L1, L2 at 359² (the bench's case).
+            let crops = extract_objects(&mu, &mask, &["vertebrae_T12", "vertebrae_L1", "vertebrae_L2"], 5.0)
+                .expect("vertebrae");
+            let prepared: Vec<PreparedVolume> = crops.iter().map(|c| PreparedVolume::new(&c.volume)).collect();
+            let pivot = centre_ct(&crops[1].volume);
+            let views = [ap(pivot, 0.0, 0.0), ap(pivot, 20f64.to_radians(), 0.0)];
+            let per: Vec<Vec<DrrObject<'_>>> = (0..20)
+                .flat_map(|i| {
+                    let prepared = &prepared;
+                    views.iter().map(move |&view| {
+                        prepared
+                            .iter()
+                            .enumerate()
+                            .map(|(o, crop)| DrrObject::prepared(crop, perturbed(view, pivot, i, o)))
+                            .collect()
+                    })
+                })
+                .collect();
+            let level = CarmGeometry::centred(1436, 1436, 0.194, 1020.0).downsampled(0.25);
+            let requests: Vec<DrrRequest<'_>> = per
+                .iter()
+                .map(|o| DrrRequest {
+                    geometry: &level,
+                    objects: o,
+                })
+                .collect();
+            let sum = checksum(&render_batch(&requests, &s));
+            let cpu = cpu_per_call(5, &|| {
+                black_box(render_batch(black_box(&requests), &s));
+            });
+            println!("ct_batch_20x2x3_359: {cpu}; checksum {sum:016x}");
+        }
+        if "device_oblique_384".contains(&only) {
+            // The injector model turned 50° and 35° off the view axis (the bench's case).
+            let device = DeviceDesign::default()
+                .build(&RasterSettings::default())
+                .expect("default device");
+            let device_p = PreparedVolume::new(&device.volume);
+            let ext = device.volume.extent_mm();
+            let centre = device
+                .volume
+                .frame_from_voxel
+                .transform_point(&Point::new(ext[0] / 2.0, ext[1] / 2.0, ext[2] / 2.0))
+                .coords
+                .coords;
+            let images: Vec<Image> = [(50.0f64, 35.0f64), (0.0, 0.0), (80.0, 10.0)]
+                .iter()
+                .map(|&(ax, ay)| {
+                    let r = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), ax.to_radians())
+                        * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), ay.to_radians());
+                    let pose: Pose<Carm, Device> = Pose::from_parts(Vector3::new(0.0, 0.0, 600.0) - r * centre, r);
+                    render(&g, &[DrrObject::prepared(&device_p, pose)], &s)
+                })
+                .collect();
+            let r = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), 50f64.to_radians())
+                * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), 35f64.to_radians());
+            let pose: Pose<Carm, Device> = Pose::from_parts(Vector3::new(0.0, 0.0, 600.0) - r * centre, r);
+            let objects = [DrrObject::prepared(&device_p, pose)];
+            let cpu = cpu_per_call(100, &|| {
+                black_box(render(&g, black_box(&objects), &s));
+            });
+            println!("device_oblique_384: {cpu}; checksum {:016x}", checksum(&images));
         }
     });
 }

@@ -70,9 +70,16 @@
 //!   power-of-two side (up to 4096; the padding is never read), so the row and slice strides
 //!   are constants: the eight voxels of a cell come from one fixed-size window at constant
 //!   offsets (one bounds check per sample instead of four, no multiplication).
-//! * **Two rays at once.** In dense volumes neighbouring rays of a row are marched in lockstep
-//!   (each with its own sum): the two independent chains overlap in the pipeline, and the
-//!   second ray finds the first one's cache lines in L1.
+//! * **Four rays at once, in tiles.** In dense volumes four neighbouring rays of a row are
+//!   marched in lockstep, each with its own sum, their positions, fractions and lerps held
+//!   lane by lane in arrays (struct of arrays) so that the compiler does the arithmetic in
+//!   vector registers (the same operations on every lane, so the same bits as one ray alone;
+//!   no FMA contraction). Sixty-four rays (sixteen such groups) are marched together in
+//!   chunks of 32 samples, group after group: a group's chunk reads few cache lines, and the
+//!   next group, its neighbours, finds them in L1 (marching each group's whole ray before the
+//!   next one read the same lines from L2). Every ray's samples are still summed in its own
+//!   order, one after the other; the ends of the rays past their group's common length and
+//!   the last one to three rays of a row are marched on their own.
 //! * **Empty-space skipping.** A [`PreparedVolume`] in which at most half of the cells are
 //!   *live* (a cell is live when one of its eight voxels is not ±0; NaN counts as live), such
 //!   as a label-masked vertebra crop (about 14% live), skips work on dead cells. A sample in a
@@ -98,7 +105,8 @@
 //! Measured with `cargo bench -p foramen-imaging --bench drr` on the 2-core development
 //! machine (an AMD EPYC shared with other builds, load 4–6, so each run had about one core;
 //! see the bench's documentation for the cases), criterion medians of two runs, first
-//! implementation → this one, and in brackets the CPU time of all threads together:
+//! implementation → the previous version (two rays at once), and in brackets the CPU time of
+//! all threads together:
 //!
 //! | case | before | after |
 //! | --- | --- | --- |
@@ -107,10 +115,34 @@
 //! | `ct_batch_20x2x3_359` (λ 20 × 2 views × 3 vertebrae) | 2.2–2.5 s (2.2 s) | 0.93–1.08 s (0.69 s) |
 //! | `ct_batch_20x2x3_180` | 0.56–0.86 s (0.56 s) | 0.20–0.32 s (0.20 s) |
 //!
+//! Four rays in lockstep in tiles (this version), measured in one session on the same machine
+//! (load average 7–18: other builds on both cores), before → after. CPU time of one thread per
+//! render, `cargo run --release -p foramen-imaging --example drr_cpu` (its checksums of the
+//! images' bits were the same before and after, for the prepared and the plain volumes):
+//!
+//! | case | before | after |
+//! | --- | --- | --- |
+//! | `ct_full_384` (dense: four rays at once) | 438–455 ms | 310–318 ms |
+//! | `ct_vertebra_384` (sparse, unchanged path) | 5.0–5.1 ms | 4.95–5.15 ms |
+//! | `ct_batch_20x2x3_359` (sparse crops, unchanged path) | 710–714 ms | 718 ms |
+//! | `device_oblique_384` (sparse, unchanged path) | 8.7–9.2 ms | 9.4 ms |
+//!
+//! Criterion medians (wall clock, so they include waiting for a core: the `before` run had the
+//! heavier load), `cargo bench -p foramen-imaging --bench drr -- --warm-up-time 1
+//! --measurement-time 3 'full_volume_384|ct_full_384$|ct_vertebra_384$'`: `full_volume_384`
+//! 955 → 519 ms, `ct_full_384` 922 → 341 ms, `ct_vertebra_384` 14.6 → 4.95 ms.
+//!
 //! The targets (60 ms and 1 ms on two cores) are not reached. What is left is the
-//! per-sample trilinear arithmetic (about 8 ns per sample of the full CT: SSE2 only, and no
-//! explicit SIMD without `unsafe`) and, for small crops, the per-ray set-up (about 120 ns per
-//! traced ray: a square root and seven divisions whose results the specification fixes).
+//! per-sample trilinear arithmetic (about 5.9 ns per sample of the full CT on one thread:
+//! SSE2 only, and no explicit SIMD, whose intrinsics need `unsafe` to call even for the
+//! baseline features) and, for sparse crops (what a registration renders), the per-ray set-up
+//! and the samples themselves: for `ct_vertebra_384`, 15.2 k rays are traced (83 samples each),
+//! the live extents hold 0.50 M samples of which 0.27 M are in live cells; set-up, live spans
+//! and the row pass were 1.7 ms of its 4.8 ms, the marches the rest (counted and timed with
+//! temporary instrumentation). Marching the live extents densely with the four-ray kernel
+//! (exact: the dead samples add `+0.0`) instead of with the distance skips measured
+//! 4.7–4.95 ms for the vertebra and 720 ms for the batch, no gain for the batch, so it was
+//! left out.
 
 use core::fmt;
 
