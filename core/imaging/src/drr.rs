@@ -132,6 +132,14 @@
 //! --measurement-time 3 'full_volume_384|ct_full_384$|ct_vertebra_384$'`: `full_volume_384`
 //! 955 → 519 ms, `ct_full_384` 922 → 341 ms, `ct_vertebra_384` 14.6 → 4.95 ms.
 //!
+//! Registration renders sparse crops (unchanged path), so it is not faster:
+//! `cargo bench --bench intraop -- phantom` (dense 16³ phantoms, short rays) gave
+//! `intraop_phantom/fast` 4.09 s before and 4.09 s after (criterion medians, back to back at
+//! load 4–5; 50.3 s and 50.6 s user CPU for the whole bench run), and the CI reduced study
+//! (`foramen study --preset ci --trials 2 --workflows single,joint_device,multi_device --check
+//! ci`, test profile) wrote the same `trials.csv` and `summary.json` apart from the timing
+//! columns (189.5 s user CPU before, 196.6 s after, the latter partly beside a build).
+//!
 //! The targets (60 ms and 1 ms on two cores) are not reached. What is left is the
 //! per-sample trilinear arithmetic (about 5.9 ns per sample of the full CT on one thread:
 //! SSE2 only, and no explicit SIMD, whose intrinsics need `unsafe` to call even for the
