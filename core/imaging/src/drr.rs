@@ -70,9 +70,16 @@
 //!   power-of-two side (up to 4096; the padding is never read), so the row and slice strides
 //!   are constants: the eight voxels of a cell come from one fixed-size window at constant
 //!   offsets (one bounds check per sample instead of four, no multiplication).
-//! * **Two rays at once.** In dense volumes neighbouring rays of a row are marched in lockstep
-//!   (each with its own sum): the two independent chains overlap in the pipeline, and the
-//!   second ray finds the first one's cache lines in L1.
+//! * **Four rays at once, in tiles.** In dense volumes four neighbouring rays of a row are
+//!   marched in lockstep, each with its own sum, their positions, fractions and lerps held
+//!   lane by lane in arrays (struct of arrays) so that the compiler does the arithmetic in
+//!   vector registers (the same operations on every lane, so the same bits as one ray alone;
+//!   no FMA contraction). Sixty-four rays (sixteen such groups) are marched together in
+//!   chunks of 32 samples, group after group: a group's chunk reads few cache lines, and the
+//!   next group, its neighbours, finds them in L1 (marching each group's whole ray before the
+//!   next one read the same lines from L2). Every ray's samples are still summed in its own
+//!   order, one after the other; the ends of the rays past their group's common length and
+//!   the last one to three rays of a row are marched on their own.
 //! * **Empty-space skipping.** A [`PreparedVolume`] in which at most half of the cells are
 //!   *live* (a cell is live when one of its eight voxels is not ±0; NaN counts as live), such
 //!   as a label-masked vertebra crop (about 14% live), skips work on dead cells. A sample in a
@@ -98,7 +105,8 @@
 //! Measured with `cargo bench -p foramen-imaging --bench drr` on the 2-core development
 //! machine (an AMD EPYC shared with other builds, load 4–6, so each run had about one core;
 //! see the bench's documentation for the cases), criterion medians of two runs, first
-//! implementation → this one, and in brackets the CPU time of all threads together:
+//! implementation → the previous version (two rays at once), and in brackets the CPU time of
+//! all threads together:
 //!
 //! | case | before | after |
 //! | --- | --- | --- |
@@ -107,10 +115,42 @@
 //! | `ct_batch_20x2x3_359` (λ 20 × 2 views × 3 vertebrae) | 2.2–2.5 s (2.2 s) | 0.93–1.08 s (0.69 s) |
 //! | `ct_batch_20x2x3_180` | 0.56–0.86 s (0.56 s) | 0.20–0.32 s (0.20 s) |
 //!
+//! Four rays in lockstep in tiles (this version), measured in one session on the same machine
+//! (load average 7–18: other builds on both cores), before → after. CPU time of one thread per
+//! render, `cargo run --release -p foramen-imaging --example drr_cpu` (its checksums of the
+//! images' bits were the same before and after, for the prepared and the plain volumes):
+//!
+//! | case | before | after |
+//! | --- | --- | --- |
+//! | `ct_full_384` (dense: four rays at once) | 438–455 ms | 310–318 ms |
+//! | `ct_vertebra_384` (sparse, unchanged path) | 5.0–5.1 ms | 4.95–5.15 ms |
+//! | `ct_batch_20x2x3_359` (sparse crops, unchanged path) | 710–714 ms | 718 ms |
+//! | `device_oblique_384` (sparse, unchanged path) | 8.7–9.2 ms | 9.4 ms |
+//!
+//! Criterion medians (wall clock, so they include waiting for a core: the `before` run had the
+//! heavier load), `cargo bench -p foramen-imaging --bench drr -- --warm-up-time 1
+//! --measurement-time 3 'full_volume_384|ct_full_384$|ct_vertebra_384$'`: `full_volume_384`
+//! 955 → 519 ms, `ct_full_384` 922 → 341 ms, `ct_vertebra_384` 14.6 → 4.95 ms.
+//!
+//! Registration renders sparse crops (unchanged path), so it is not faster:
+//! `cargo bench --bench intraop -- phantom` (dense 16³ phantoms, short rays) gave
+//! `intraop_phantom/fast` 4.09 s before and 4.09 s after (criterion medians, back to back at
+//! load 4–5; 50.3 s and 50.6 s user CPU for the whole bench run), and the CI reduced study
+//! (`foramen study --preset ci --trials 2 --workflows single,joint_device,multi_device --check
+//! ci`, test profile) wrote the same `trials.csv` and `summary.json` apart from the timing
+//! columns (189.5 s user CPU before, 196.6 s after, the latter partly beside a build).
+//!
 //! The targets (60 ms and 1 ms on two cores) are not reached. What is left is the
-//! per-sample trilinear arithmetic (about 8 ns per sample of the full CT: SSE2 only, and no
-//! explicit SIMD without `unsafe`) and, for small crops, the per-ray set-up (about 120 ns per
-//! traced ray: a square root and seven divisions whose results the specification fixes).
+//! per-sample trilinear arithmetic (about 5.9 ns per sample of the full CT on one thread:
+//! SSE2 only, and no explicit SIMD, whose intrinsics need `unsafe` to call even for the
+//! baseline features) and, for sparse crops (what a registration renders), the per-ray set-up
+//! and the samples themselves: for `ct_vertebra_384`, 15.2 k rays are traced (83 samples each),
+//! the live extents hold 0.50 M samples of which 0.27 M are in live cells; set-up, live spans
+//! and the row pass were 1.7 ms of its 4.8 ms, the marches the rest (counted and timed with
+//! temporary instrumentation). Marching the live extents densely with the four-ray kernel
+//! (exact: the dead samples add `+0.0`) instead of with the distance skips measured
+//! 4.7–4.95 ms for the vertebra and 720 ms for the batch, no gain for the batch, so it was
+//! left out.
 
 use core::fmt;
 
@@ -983,6 +1023,15 @@ struct Ray {
     n: usize,
 }
 
+impl Ray {
+    /// A ray of no samples (a placeholder).
+    const EMPTY: Self = Self {
+        pos: [0; 3],
+        delta: [0; 3],
+        n: 0,
+    };
+}
+
 /// Adds the object's line integrals (`step ·` the march) to `out` (pixels whose rays are
 /// `rays(0..out.len())`): in pairs of rays for dense grids, one ray at a time with empty-space
 /// skipping for sparse ones.
@@ -997,7 +1046,9 @@ fn march_row<R: Rows>(rows: R, o: &Object<'_>, rays: impl Fn(usize) -> Option<Pi
     // A power of two in the normal range (its reciprocal is exact).
     let step_pow2 = step.is_normal() && (1.0 / step).is_normal() && step.to_bits() & ((1 << 52) - 1) == 0;
     let mut setups = [None; CHUNK];
-    let mut pending: Option<(usize, Ray)> = None;
+    // Dense grids: rays waiting to be marched four at a time (their pixels and rays).
+    let mut pending: [(usize, Ray); TILE] = [(0, Ray::EMPTY); TILE];
+    let mut waiting = 0;
     let mut c0 = 0;
     while c0 < out.len() {
         let len = CHUNK.min(out.len() - c0);
@@ -1024,18 +1075,26 @@ fn march_row<R: Rows>(rows: R, o: &Object<'_>, rays: impl Fn(usize) -> Option<Pi
                 }
                 continue;
             }
-            match pending.take() {
-                None => pending = Some((u, ray)),
-                Some((u_first, first)) => {
-                    let (s0, s1) = march_pair(rows, data, &first, &ray);
-                    add(&mut out[u_first], s0);
-                    add(&mut out[u], s1);
-                }
+            pending[waiting] = (u, ray);
+            waiting += 1;
+            if waiting == TILE {
+                waiting = 0;
+                march_tile(rows, data, &pending, |u, s| add(&mut out[u], s));
             }
         }
         c0 += len;
     }
-    if let Some((u, ray)) = pending {
+    // The last rays of the row: groups of four, then one to three.
+    let full = waiting / 4 * 4;
+    march_tile(rows, data, &pending[..full], |u, s| add(&mut out[u], s));
+    let rest = &pending[full..waiting];
+    if let [(ua, a), (ub, b), ..] = rest {
+        let (sa, sb) = march_pair(rows, data, a, b);
+        add(&mut out[*ua], sa);
+        add(&mut out[*ub], sb);
+    }
+    if rest.len() % 2 == 1 {
+        let (u, ray) = rest[rest.len() - 1];
         add(&mut out[u], march_one(rows, data, ray.pos, ray.delta, ray.n, 0.0));
     }
 }
@@ -1164,6 +1223,99 @@ fn march_pair<R: Rows>(rows: R, data: &[f32], a: &Ray, b: &Ray) -> (f64, f64) {
         march_one(rows, data, pa, da, a.n - m, sa),
         march_one(rows, data, pb, db, b.n - m, sb),
     )
+}
+
+/// Rays marched together in a tile (sixteen groups of four), in chunks of
+/// [`TILE_SAMPLES`] samples: each group's chunk reads few enough cache lines that the next
+/// group, whose rays are the neighbours of its own, finds them in L1.
+const TILE: usize = 64;
+
+/// Samples per group and chunk of a tile.
+const TILE_SAMPLES: usize = 32;
+
+/// Four rays in lockstep: positions, increments and sums lane by lane (struct of arrays, so
+/// that the compiler can do the arithmetic in vector registers: the same operations on every
+/// lane, so the same bits).
+#[derive(Copy, Clone)]
+struct Quad {
+    /// `p[axis][lane]`, 32.32 fixed point.
+    p: [[i64; 4]; 3],
+    /// `d[axis][lane]`.
+    d: [[i64; 4]; 3],
+    /// The lanes' sums.
+    sum: [f64; 4],
+}
+
+impl Quad {
+    fn new(rays: [&Ray; 4]) -> Self {
+        Self {
+            p: core::array::from_fn(|ax| core::array::from_fn(|l| rays[l].pos[ax])),
+            d: core::array::from_fn(|ax| core::array::from_fn(|l| rays[l].delta[ax])),
+            sum: [0.0; 4],
+        }
+    }
+
+    /// The next `k` samples of every lane (each lane's `march_one` of them).
+    #[inline(always)]
+    fn run<R: Rows>(&mut self, rows: R, data: &[f32], k: usize) {
+        let (mut p, d, mut sum) = (self.p, self.d, self.sum);
+        for _ in 0..k {
+            let base: [usize; 4] = core::array::from_fn(|l| cell(rows, [p[0][l], p[1][l], p[2][l]]));
+            let f: [[f32; 4]; 3] = core::array::from_fn(|ax| core::array::from_fn(|l| (p[ax][l] as u32) as f32 * FRAC));
+            // `w[l][r]`: lane `l`'s x-pair of row `r` (00, 10, 01, 11).
+            let w: [[[f32; 2]; 4]; 4] = core::array::from_fn(|l| rows.pairs(data, base[l]));
+            let c: [[f32; 4]; 4] =
+                core::array::from_fn(|r| core::array::from_fn(|l| w[l][r][0] + f[0][l] * (w[l][r][1] - w[l][r][0])));
+            let c0: [f32; 4] = core::array::from_fn(|l| c[0][l] + f[1][l] * (c[1][l] - c[0][l]));
+            let c1: [f32; 4] = core::array::from_fn(|l| c[2][l] + f[1][l] * (c[3][l] - c[2][l]));
+            for l in 0..4 {
+                sum[l] += f64::from(c0[l] + f[2][l] * (c1[l] - c0[l]));
+            }
+            for ax in 0..3 {
+                for l in 0..4 {
+                    p[ax][l] += d[ax][l];
+                }
+            }
+        }
+        (self.p, self.sum) = (p, sum);
+    }
+}
+
+/// The marches of `rays` (a multiple of four, at most [`TILE`]): in groups of four
+/// neighbours, each group in lockstep over its rays' common length, the groups taken in turn
+/// chunk by chunk ([`TILE_SAMPLES`] samples), then each ray's remaining samples on its own.
+/// Every ray's samples are summed in its own order, so `done(i, sum)` receives exactly
+/// `march_one` of ray `i`.
+#[inline(always)]
+fn march_tile<R: Rows>(rows: R, data: &[f32], rays: &[(usize, Ray)], mut done: impl FnMut(usize, f64)) {
+    let mut quads = [Quad {
+        p: [[0; 4]; 3],
+        d: [[0; 4]; 3],
+        sum: [0.0; 4],
+    }; TILE / 4];
+    let mut common = [0usize; TILE / 4];
+    let groups = rays.len() / 4;
+    for (g, group) in rays.chunks_exact(4).enumerate() {
+        quads[g] = Quad::new(core::array::from_fn(|l| &group[l].1));
+        common[g] = group.iter().map(|(_, r)| r.n).min().unwrap_or(0);
+    }
+    let longest = common[..groups].iter().copied().max().unwrap_or(0);
+    let mut s = 0;
+    while s < longest {
+        for (q, &m) in quads[..groups].iter_mut().zip(&common) {
+            if m > s {
+                q.run(rows, data, TILE_SAMPLES.min(m - s));
+            }
+        }
+        s += TILE_SAMPLES;
+    }
+    for (g, group) in rays.chunks_exact(4).enumerate() {
+        let q = &quads[g];
+        for (l, (i, r)) in group.iter().enumerate() {
+            let p = [q.p[0][l], q.p[1][l], q.p[2][l]];
+            done(*i, march_one(rows, data, p, r.delta, r.n - common[g], q.sum[l]));
+        }
+    }
 }
 
 /// The samples `s0..=s1` of `ray` outside which no sample is in a live cell (`None`: no
