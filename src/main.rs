@@ -497,6 +497,12 @@ fn scenario_config(args: &SimulateArgs, seed: u64) -> ScenarioConfig {
         pace: args.pace,
         ..ScenarioConfig::default()
     };
+    if args.registration == RegistrationArg::Pipeline {
+        // The acquisition in the simulated OR (three views, three configurations each) and
+        // the registration's 15 s latency come before the six targets: 600 s of simulated
+        // time ended a measured seed-1 procedure in its last retraction.
+        cfg.max_time_ns = cfg.max_time_ns.max(1_200_000_000_000);
+    }
     match args.fault {
         Some(FaultArg::TrackerDropout) => {
             cfg.faults.push(Fault::TrackerDropout {
@@ -619,10 +625,14 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
                 or.wall_s,
                 or.stage_seconds
                     .iter()
-                    .map(|(n, t)| format!("{n} {t:.1} s"))
+                    .zip(&or.stage_evaluations)
+                    .map(|((n, t), (_, e))| format!("{n} {t:.1} s / {e} evaluations"))
                     .collect::<Vec<_>>()
                     .join(", ")
             );
+            for (name, stop, costs) in &or.finals {
+                outln!("  final run {name:<22} {stop:?}, mean cost per view {costs:.3?}");
+            }
         }
         if let Some(sink) = scenario.sink.take() {
             all_ok &= finish_log(sink, &path);
@@ -760,8 +770,15 @@ fn print_registration(r: &foramen_sim::RegistrationReport) {
     if let Some(e) = &r.error {
         outln!("  failed: {e}");
     }
-    for e in r.vertebrae.iter().chain(&r.device).chain(&r.views) {
-        outln!("  {:<16} {:7.3} mm  {:6.3}°", e.name, e.mm, e.deg);
+    for e in r
+        .vertebrae
+        .iter()
+        .chain(&r.vertebrae_in_carm)
+        .chain(&r.device)
+        .chain(&r.views)
+        .chain(&r.init)
+    {
+        outln!("  {:<22} {:7.3} mm  {:6.3}°", e.name, e.mm, e.deg);
     }
     if let Some(res) = &r.result {
         let m = &res.metrics;

@@ -1747,8 +1747,48 @@ impl Controller {
         let chain = self.chain?;
         let j = self.kin.jacobian(&s.q, &chain.flange_from_tip);
         let limit = self.config.guards.free_speed_mm_s;
+        let qd = self.shape_joint_move(&j, qd, limit, dt);
         self.limit_and_check(s, &j, qd, limit, dt)
             .map(|qd| Motion::Move(qd, None))
+    }
+
+    /// The joint-space move's own profile, inside H4's limits so that H4 only records a real
+    /// excess: the proportional law's velocity `qd` scaled (its direction kept) to
+    /// [`MOVE_LIMIT_FRACTION`] of the joint speed limits and of `tip_limit` by the model, then
+    /// reached from the previous command at that fraction of the acceleration limits (a
+    /// proportional law alone steps its velocity at the start of every move, which H4 then
+    /// clipped at tens of rad/s² against 2.5).
+    fn shape_joint_move(&self, j: &nalgebra::Matrix6<f64>, mut qd: [f64; 6], tip_limit: f64, dt: f64) -> [f64; 6] {
+        let lim = &self.soft_limits;
+        let f = MOVE_LIMIT_FRACTION;
+        let mut scale = 1.0f64;
+        for i in 0..6 {
+            let v = libm::fabs(qd[i]);
+            if v > f * lim.velocity_max[i] {
+                scale = scale.min(f * lim.velocity_max[i] / v);
+            }
+        }
+        let tip = (j.fixed_rows::<3>(0) * Vector6::from_column_slice(&qd)).norm() * scale;
+        if tip > f * tip_limit {
+            scale *= f * tip_limit / tip;
+        }
+        for x in &mut qd {
+            *x *= scale;
+        }
+        let mut ramp = 1.0f64;
+        for i in 0..6 {
+            let dv = libm::fabs(qd[i] - self.last_qd[i]);
+            let allowed = f * lim.acceleration_max[i] * dt;
+            if dv > allowed {
+                ramp = ramp.min(allowed / dv);
+            }
+        }
+        if ramp < 1.0 {
+            for i in 0..6 {
+                qd[i] = self.last_qd[i] + (qd[i] - self.last_qd[i]) * ramp;
+            }
+        }
+        qd
     }
 
     fn approach_motion(
@@ -2190,6 +2230,10 @@ impl Controller {
         Some(qd)
     }
 }
+
+/// The share of H4's joint speed, acceleration and tip-speed limits that the acquisition's
+/// joint-space moves plan to (the rest is margin for the model and rounding).
+const MOVE_LIMIT_FRACTION: f64 = 0.9;
 
 // Keeps `Device` in use for the docs' frame list without a dead import warning.
 #[allow(dead_code)]

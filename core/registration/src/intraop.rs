@@ -18,8 +18,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::cmaes::StopReason;
 use crate::engine::{Outcome, RegistrationError};
-use crate::pipeline::{PreparedImage, Schedule};
+use crate::pipeline::{Moving, PreparedImage, Schedule, run};
 use crate::workflows::{self, AutoInitSettings, VertebraObject, VertebraSettings};
+use foramen_imaging::drr::DrrObject;
 
 /// The pixel pitch (mm) that pyramid factors refer to: the CIOS Fusion detector's.
 pub const REFERENCE_PIXEL_MM: f64 = 0.194;
@@ -82,6 +83,10 @@ pub struct IntraopSpine<'a> {
 pub enum SpineInit {
     /// From a given `T_{C0←CT}` (e.g. landmarks).
     Manual(Pose<Carm, Ct>),
+    /// From the registered device: `T_{C0←CT} = T_{C0←D0} · T_{D0←CT}` with this `T_{D0←CT}`
+    /// (e.g. the robot's forward kinematics and the plan's nominal patient placement; the
+    /// C-arm's set-up error then drops out). Needs device images.
+    RelativeToDevice(Pose<Device, Ct>),
     /// From the nominal AP set-up ([`nominal_ap`]): the vertebrae's mean centroid at the
     /// isocentre `source_to_iso_mm` along the reference view's beam, then
     /// [`workflows::automatic_rigid_spine`] with [`IntraopSettings::auto_init`].
@@ -136,6 +141,27 @@ pub struct IntraopSettings {
     pub vertebra: VertebraSettings,
     /// The automatic initialisation's multi-start search (with [`SpineInit::Automatic`]).
     pub auto_init: AutoInitSettings,
+    /// Each device image minus its view's spine image (line integrals) before the device
+    /// stages: the C-arm stays put between a view's spine image and its device images (the
+    /// paper's Fig. 4), so the difference is the device alone and the anatomy's edges no longer
+    /// compete with the device's in the similarity. Needs a spine image in every view with
+    /// device images, of the same size.
+    #[serde(default)]
+    pub subtract_spine: bool,
+    /// After the device stages, each configuration registered on its own in every view (the
+    /// views as recovered), from `T_{C0←D0} · T_{D0←Dj}`: the device poses a controller checks
+    /// against its tracker ([`IntraopResult::device_per_config`]). `None`: the configurations are
+    /// placed by their relative poses alone.
+    #[serde(default)]
+    pub device_per_config: Option<Schedule>,
+    /// After vertebra-by-vertebra (with several views, device and spine images): each side view
+    /// `T_{Ck←C0}` refined on its spine and device images together (the vertebrae and device
+    /// configurations held at their reference-view estimates, the view moving), then the
+    /// multi-view device, each configuration and vertebra-by-vertebra again in the refined
+    /// views (the multi-view device's and the vertebrae's schedules with their σ halved: they
+    /// start from their estimates). `None`: the views are the device's alone.
+    #[serde(default)]
+    pub view_refine: Option<Schedule>,
 }
 
 impl IntraopSettings {
@@ -160,6 +186,9 @@ impl IntraopSettings {
                 sweeps: 1,
             },
             auto_init: AutoInitSettings::default(),
+            subtract_spine: false,
+            device_per_config: None,
+            view_refine: None,
         }
     }
 
@@ -198,7 +227,10 @@ impl IntraopSettings {
 
     /// The pyramid factors device images need, in order, without repeats.
     fn device_factors(&self) -> Vec<f64> {
-        union_factors(&[&self.device, &self.device_refine])
+        let mut s = vec![&self.device, &self.device_refine];
+        s.extend(self.device_per_config.as_ref());
+        s.extend(self.view_refine.as_ref());
+        union_factors(&s)
     }
 
     /// The pyramid factors spine images need.
@@ -207,6 +239,7 @@ impl IntraopSettings {
         if automatic {
             s.push(&self.auto_init.search);
         }
+        s.extend(self.view_refine.as_ref());
         union_factors(&s)
     }
 }
@@ -320,6 +353,10 @@ pub struct IntraopResult {
     /// `T_{C0←D0}`: the device (configuration 0) in the reference view (`None` without device
     /// images).
     pub device: Option<Pose<Carm, Device>>,
+    /// `T_{C0←Dj}` per configuration `j` of [`IntraopProblem::configs`]: registered on its own
+    /// with [`IntraopSettings::device_per_config`], else `T_{C0←D0} · T_{D0←Dj}` (empty without
+    /// device images).
+    pub device_per_config: Vec<Pose<Carm, Device>>,
     /// `T_{Ck←C0}` per view (view 0 the identity; recovered from the device with several views).
     pub views: Vec<Pose<CarmView, Carm>>,
     /// `T_{C0←CT}` of the rigid spine registration (`None` without spine images).
@@ -357,6 +394,17 @@ fn prepare(
     crop_px: usize,
     factors: &[f64],
 ) -> Result<PreparedImage, RegistrationError> {
+    prepare_image(problem, i, problem.images[i].image, crop_px, factors)
+}
+
+/// [`prepare`] of `pixels` in place of image `i`'s own (its geometry and view).
+fn prepare_image(
+    problem: &IntraopProblem<'_>,
+    i: usize,
+    pixels: &Image,
+    crop_px: usize,
+    factors: &[f64],
+) -> Result<PreparedImage, RegistrationError> {
     let im = &problem.images[i];
     let g = &im.geometry;
     if !(g.pixel_mm.is_finite() && g.pixel_mm > 0.0) {
@@ -366,8 +414,73 @@ fn prepare(
         )));
     }
     let scale = ((REFERENCE_PIXEL_MM / g.pixel_mm * 1e6).round() / 1e6).min(1.0);
-    PreparedImage::new(im.image, g, crop_px, factors, scale, Pose::identity_between())
+    PreparedImage::new(pixels, g, crop_px, factors, scale, Pose::identity_between())
         .map_err(|e| setting(format!("image {i}: {e}")))
+}
+
+/// Device image `i` minus its view's spine image `spine` (line integrals, pixel by pixel).
+fn subtract(problem: &IntraopProblem<'_>, i: usize, spine: Option<usize>) -> Result<Image, RegistrationError> {
+    let im = &problem.images[i];
+    let s = spine.map(|s| problem.images[s].image).ok_or_else(|| {
+        setting(format!(
+            "image {i}: subtract_spine needs a spine image in view {}",
+            im.view
+        ))
+    })?;
+    if s.width != im.image.width || s.height != im.image.height {
+        return Err(setting(format!(
+            "image {i}: {}×{} px, but view {}'s spine image is {}×{} px (subtract_spine)",
+            im.image.width, im.image.height, im.view, s.width, s.height
+        )));
+    }
+    let mut d = im.image.clone();
+    for (a, b) in d.pixels.iter_mut().zip(&s.pixels) {
+        *a -= *b;
+    }
+    Ok(d)
+}
+
+/// Each configuration `j` registered on its own in every view (`per_view[k][j]`), from
+/// `starts[j]`, which it updates. Returns the levels (in configuration order), the indices of
+/// each configuration's final level and the views of a level's shots.
+type PerConfig = (Vec<Outcome>, Vec<usize>, Vec<usize>);
+fn per_config(
+    per_view: &[Vec<PreparedImage>],
+    views: &[Pose<CarmView, Carm>],
+    model: &IntraopDevice<'_>,
+    starts: &mut [Pose<Carm, Device>],
+    schedule: &Schedule,
+    seed: u64,
+) -> Result<PerConfig, RegistrationError> {
+    let mut levels = Vec::new();
+    let mut finals = Vec::new();
+    let mut shot_views = Vec::new();
+    for (j, start) in starts.iter_mut().enumerate() {
+        let imgs: Vec<Vec<PreparedImage>> = per_view
+            .iter()
+            .map(|v| v.get(j).cloned().into_iter().collect())
+            .collect();
+        let r = workflows::device_in_views(
+            &imgs,
+            views,
+            model.volume,
+            &model.rotation_centre,
+            *start,
+            &[Pose::identity()],
+            schedule,
+            seed.wrapping_add(2000 + j as u64),
+        )
+        .map_err(|e| setting(format!("device configuration {j} registration: {e}")))?;
+        *start = r.pose;
+        levels.extend(r.run.levels);
+        finals.push(levels.len() - 1);
+        shot_views = imgs
+            .iter()
+            .enumerate()
+            .flat_map(|(k, v)| std::iter::repeat_n(k, v.len()))
+            .collect();
+    }
+    Ok((levels, finals, shot_views))
 }
 
 /// Runs the whole intra-operative registration: with device images, the device per view
@@ -399,14 +512,34 @@ pub fn register(
     // Device: per view, its configurations in order.
     let device_factors = settings.device_factors();
     let mut device_images: Vec<Vec<(usize, PreparedImage)>> = vec![Vec::new(); n_views];
+    // The first spine image of each view (the one a device image's background is taken from).
+    let mut spine_of_view: Vec<Option<usize>> = vec![None; n_views];
+    for (i, im) in problem.images.iter().enumerate() {
+        if im.kind == ImageKind::Spine && spine_of_view[im.view].is_none() {
+            spine_of_view[im.view] = Some(i);
+        }
+    }
     for (i, im) in problem.images.iter().enumerate() {
         if im.kind == ImageKind::Device {
-            device_images[im.view].push((im.config, prepare(problem, i, settings.crop_px, &device_factors)?));
+            let p = if settings.subtract_spine {
+                let d = subtract(problem, i, spine_of_view[im.view])?;
+                prepare_image(problem, i, &d, settings.crop_px, &device_factors)?
+            } else {
+                prepare(problem, i, settings.crop_px, &device_factors)?
+            };
+            device_images[im.view].push((im.config, p));
         }
     }
     let mut views: Vec<Pose<CarmView, Carm>> = vec![Pose::identity_between()];
     let mut device_pose: Option<Pose<Carm, Device>> = None;
     let mut final_device_stage = None;
+    let mut config_stage = None;
+    let mut device_per_config = Vec::new();
+    // Kept for the view refinement: the device model, its prepared images per view (in
+    // configuration order) and the configurations' relative poses.
+    let mut device_model: Option<IntraopDevice<'_>> = None;
+    let mut device_views: Vec<Vec<PreparedImage>> = Vec::new();
+    let mut device_rel: Vec<Pose<Device, Device>> = Vec::new();
     if device_images.iter().any(|v| !v.is_empty()) {
         let model = problem
             .device
@@ -522,6 +655,26 @@ pub fn register(
             device_pose = Some(r.pose);
         }
         final_device_stage = Some(stages.len() - 1);
+        if let Some(d0) = device_pose {
+            device_per_config = rel.iter().map(|r| d0 * *r).collect();
+        }
+        // With the view refinement the configurations are registered once, in the refined views.
+        let refine_views =
+            settings.view_refine.is_some() && per_view.len() > 1 && !spine_of_view.iter().all(Option::is_none);
+        if let Some(schedule) = settings.device_per_config.as_ref().filter(|_| !refine_views) {
+            let t = Instant::now();
+            let (levels, finals, shot_views) =
+                per_config(&per_view, &views, model, &mut device_per_config, schedule, seed)?;
+            let s = t.elapsed().as_secs_f64();
+            report(
+                StageReport::new("device_per_config", levels, &finals, &shot_views, n_views, s),
+                &mut stages,
+            );
+            config_stage = Some(stages.len() - 1);
+        }
+        device_model = Some(*model);
+        device_views = per_view;
+        device_rel = rel;
     }
 
     // Spine.
@@ -560,11 +713,11 @@ pub fn register(
             }
         }
         let shot_views: Vec<usize> = by_view.iter().map(|(k, _)| *k).collect();
-        let by_view: Vec<PreparedImage> = by_view.into_iter().map(|(_, p)| p).collect();
+        let mut by_view: Vec<PreparedImage> = by_view.into_iter().map(|(_, p)| p).collect();
         let verts: Vec<VertebraObject<'_>> = spine.vertebrae.iter().map(|v| v.object).collect();
         let t = Instant::now();
-        let rigid = match init {
-            SpineInit::Manual(start) => workflows::rigid_spine(
+        let rigid_from = |start: Pose<Carm, Ct>| {
+            workflows::rigid_spine(
                 &by_view[..1],
                 &verts,
                 spine.context,
@@ -572,7 +725,14 @@ pub fn register(
                 &settings.rigid_spine,
                 seed.wrapping_add(1),
             )
-            .map_err(|e| setting(format!("rigid spine registration: {e}")))?,
+            .map_err(|e| setting(format!("rigid spine registration: {e}")))
+        };
+        let rigid = match init {
+            SpineInit::Manual(start) => rigid_from(start)?,
+            SpineInit::RelativeToDevice(d0_from_ct) => rigid_from(
+                device_pose.ok_or_else(|| setting("init.spine relative to the device needs device images".into()))?
+                    * d0_from_ct,
+            )?,
             SpineInit::Automatic { source_to_iso_mm } => {
                 if !(source_to_iso_mm.is_finite() && source_to_iso_mm > 0.0) {
                     return Err(setting(format!(
@@ -626,10 +786,148 @@ pub fn register(
             &mut stages,
         );
         final_spine_stage = Some(stages.len() - 1);
+        let mut poses = vbv.pose;
+        if let (Some(vr), Some(dm), Some(d0)) = (&settings.view_refine, device_model, device_pose)
+            && n_views > 1
+        {
+            // Each side view refined on its spine and device images at once, the vertebrae and
+            // the device configurations where the registrations put them in the reference view:
+            // the device alone fixes a view's rotation poorly over the 200 mm from the device to
+            // the spine, and an error there moves every vertebra relative to the device.
+            let t = Instant::now();
+            let mut levels = Vec::new();
+            let n = poses.len().max(1) as f64;
+            let pivot_c = verts.iter().zip(&poses).fold(Vector3::zeros(), |s, (v, p)| {
+                s + p.transform_point(&v.centroid).coords.coords
+            }) / n;
+            let pivot = Point::<Carm>::from(nalgebra::Point3::from(pivot_c));
+            #[allow(clippy::needless_range_loop)] // view k is updated from its own images
+            for k in 1..n_views {
+                let mut imgs: Vec<PreparedImage> = shot_views
+                    .iter()
+                    .zip(&by_view)
+                    .filter(|(v, _)| **v == k)
+                    .map(|(_, p)| p.clone())
+                    .collect();
+                let n_spine = imgs.len();
+                let mut appearances = Vec::new();
+                for i in 0..n_spine {
+                    for (v, p) in verts.iter().zip(&poses) {
+                        appearances.push((i, DrrObject::prepared(v.volume, *p)));
+                    }
+                }
+                for (j, d) in device_views.get(k).into_iter().flatten().enumerate() {
+                    let mut d = d.clone();
+                    d.view_from_ref = views[k];
+                    imgs.push(d);
+                    if let Some(p) = device_per_config.get(j) {
+                        appearances.push((n_spine + j, DrrObject::prepared(dm.volume, *p)));
+                    }
+                }
+                // The rest of the CT as each spine image's background, rendered once at the
+                // view's current estimate (it is smooth; the vertebrae and the device carry
+                // the view's information).
+                let statics: Vec<Vec<DrrObject<'_>>> = (0..n_spine)
+                    .map(|_| {
+                        spine
+                            .context
+                            .map(|c| DrrObject::prepared(c, rigid.pose))
+                            .into_iter()
+                            .collect()
+                    })
+                    .collect();
+                let moving = Moving { appearances, pivot };
+                let r = run(&imgs, &[moving], &statics, vr, seed.wrapping_add(3000 + k as u64))
+                    .map_err(|e| setting(format!("view {k} refinement: {e}")))?;
+                views[k] = views[k] * r.deltas[0];
+                levels.extend(r.levels);
+            }
+            let s = t.elapsed().as_secs_f64();
+            report(
+                StageReport::new("view_refine", levels, &[], &[], n_views, s),
+                &mut stages,
+            );
+            for (p, k) in by_view.iter_mut().zip(&shot_views) {
+                p.view_from_ref = views[*k];
+            }
+            // The device and the vertebrae again, in the refined views, from their estimates:
+            // the schedules' σ halved.
+            let halved = |s: &Schedule| {
+                let mut s = s.clone();
+                for l in &mut s.levels {
+                    for x in &mut l.sigma {
+                        *x *= 0.5;
+                    }
+                }
+                s
+            };
+            let device_again = halved(&settings.device_refine);
+            let vertebra_again = VertebraSettings {
+                schedule: halved(&settings.vertebra.schedule),
+                sweeps: settings.vertebra.sweeps,
+            };
+            let t = Instant::now();
+            let r = workflows::device_in_views(
+                &device_views,
+                &views,
+                dm.volume,
+                &dm.rotation_centre,
+                d0,
+                &device_rel,
+                &device_again,
+                seed.wrapping_add(1001),
+            )
+            .map_err(|e| setting(format!("multi-view device registration (refined views): {e}")))?;
+            let finals = [r.run.levels.len().saturating_sub(1)];
+            let dev_shots: Vec<usize> = device_views
+                .iter()
+                .enumerate()
+                .flat_map(|(k, v)| std::iter::repeat_n(k, v.len()))
+                .collect();
+            let s = t.elapsed().as_secs_f64();
+            report(
+                StageReport::new("multi_view_device", r.run.levels, &finals, &dev_shots, n_views, s),
+                &mut stages,
+            );
+            final_device_stage = Some(stages.len() - 1);
+            device_pose = Some(r.pose);
+            device_per_config = device_rel.iter().map(|q| r.pose * *q).collect();
+            if let Some(schedule) = &settings.device_per_config {
+                let t = Instant::now();
+                let (levels, finals, cfg_shots) =
+                    per_config(&device_views, &views, &dm, &mut device_per_config, schedule, seed + 1)?;
+                let s = t.elapsed().as_secs_f64();
+                report(
+                    StageReport::new("device_per_config", levels, &finals, &cfg_shots, n_views, s),
+                    &mut stages,
+                );
+                config_stage = Some(stages.len() - 1);
+            }
+            let t = Instant::now();
+            let vbv = workflows::vertebra_by_vertebra(
+                &by_view,
+                &verts,
+                spine.context.map(|c| (c, rigid.pose)),
+                &poses,
+                &vertebra_again,
+                seed.wrapping_add(4),
+            )
+            .map_err(|e| setting(format!("vertebra-by-vertebra registration (refined views): {e}")))?;
+            let finals: Vec<usize> = (0..verts.len())
+                .map(|m| vbv.run.levels.len() - (verts.len() - m - 1) * per - 1)
+                .collect();
+            let s = t.elapsed().as_secs_f64();
+            report(
+                StageReport::new("vertebra_by_vertebra", vbv.run.levels, &finals, &shot_views, n_views, s),
+                &mut stages,
+            );
+            final_spine_stage = Some(stages.len() - 1);
+            poses = vbv.pose;
+        }
         vertebrae = spine
             .vertebrae
             .iter()
-            .zip(&vbv.pose)
+            .zip(&poses)
             .map(|(v, p)| (v.name.clone(), *p))
             .collect();
     }
@@ -639,7 +937,10 @@ pub fn register(
         spread_rad: 0.0,
         spread_mm: 0.0,
     };
-    for s in [final_device_stage, final_spine_stage].into_iter().flatten() {
+    for s in [final_device_stage, config_stage, final_spine_stage]
+        .into_iter()
+        .flatten()
+    {
         let r = &stages[s];
         quality.converged &= r.converged;
         quality.spread_rad = quality.spread_rad.max(r.spread_rad);
@@ -652,6 +953,7 @@ pub fn register(
     }
     Ok(IntraopResult {
         device: device_pose,
+        device_per_config,
         views,
         rigid_spine,
         auto_init,
@@ -711,6 +1013,9 @@ mod tests {
             rigid_spine: s.clone(),
             vertebra: VertebraSettings { schedule: s, sweeps: 1 },
             auto_init: AutoInitSettings::default(),
+            subtract_spine: false,
+            device_per_config: None,
+            view_refine: None,
         }
     }
 
@@ -1014,5 +1319,123 @@ mod tests {
                 .to_string()
                 .contains("source_to_iso_mm")
         );
+    }
+
+    /// With the view refinement and the per-configuration stage: the stages run in the
+    /// documented order, the quality reads the last device and vertebra stages, the spine
+    /// starts relative to the registered device, and each configuration gets its own pose.
+    #[test]
+    fn the_view_refinement_registers_the_device_and_vertebrae_again_in_the_refined_views() {
+        let scene = device_scene();
+        let prepared = PreparedVolume::new(&scene.model);
+        let vol = phantom::<Ct>();
+        let spine_prepared = PreparedVolume::new(&vol);
+        // The spine 40 mm beyond the device along the beam, turned a little.
+        let spine_truth: Pose<Carm, Ct> = Pose::from_parts(
+            Vector3::new(2.0, -3.0, 730.0),
+            UnitQuaternion::from_euler_angles(0.1, -0.2, 0.3),
+        );
+        let spine_images: Vec<Image> = scene
+            .views
+            .iter()
+            .map(|v| {
+                render(
+                    &camera(),
+                    &[DrrObject::new(&vol, spine_truth).in_view(v)],
+                    &DrrSettings::default(),
+                )
+            })
+            .collect();
+        let mut settings = small_settings();
+        settings.device_per_config = Some(one_level());
+        settings.view_refine = Some(one_level());
+        let mut problem = device_problem(&scene, &prepared);
+        for (k, image) in spine_images.iter().enumerate() {
+            problem.images.push(IntraopImage {
+                image,
+                geometry: camera(),
+                kind: ImageKind::Spine,
+                view: k,
+                config: 0,
+            });
+        }
+        let device_truth: Pose<Carm, Device> = Pose::from_isometry(*scene.init[0].isometry());
+        let offset = Pose::<Carm, Carm>::from_parts(Vector3::new(1.0, 0.5, -1.0), UnitQuaternion::identity());
+        let d0_from_ct: Pose<Device, Ct> = device_truth.inverse() * offset * spine_truth;
+        problem.spine = Some(IntraopSpine {
+            vertebrae: vec![SpineObject {
+                name: "v".into(),
+                object: VertebraObject {
+                    volume: &spine_prepared,
+                    centroid: Point::origin(),
+                },
+            }],
+            context: None,
+        });
+        problem.init.spine = Some(SpineInit::RelativeToDevice(d0_from_ct));
+        let got = register(&problem, &settings, &mut |_| {}).unwrap();
+        let names: Vec<&str> = got.stages.iter().map(|s| s.stage.as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "joint_device_view0",
+                "joint_device_view1",
+                "multi_view_device",
+                "rigid_spine",
+                "vertebra_by_vertebra",
+                "view_refine",
+                "multi_view_device",
+                "device_per_config",
+                "vertebra_by_vertebra"
+            ]
+        );
+        // One view refined (the side view), one level each; one configuration level each.
+        assert_eq!(got.stages[5].levels.len(), 1);
+        assert_eq!(got.stages[7].levels.len(), 2);
+        assert_eq!(got.device_per_config.len(), 2);
+        // The quality reads the last stages: its worst view cost is one of theirs.
+        let last = |n: &str| got.stages.iter().rposition(|s| s.stage == n).unwrap();
+        for k in 0..2 {
+            let worst = [
+                last("multi_view_device"),
+                last("device_per_config"),
+                last("vertebra_by_vertebra"),
+            ]
+            .iter()
+            .filter_map(|&i| got.stages[i].view_cost[k])
+            .fold(f64::MIN, f64::max);
+            assert_eq!(got.quality.view_cost[k], Some(worst));
+        }
+        // The configurations were registered on their own: not just the relative poses.
+        let d0 = got.device.unwrap();
+        let (mm, _) = (d0 * scene.configs[1]).difference(&got.device_per_config[1]);
+        assert!(mm > 0.0);
+        let e = scene.views[1].inverse() * got.views[1];
+        assert!(e.rotation().angle() < 10f64.to_radians(), "{}", e.rotation().angle());
+
+        // Without device images the spine cannot start relative to the device.
+        let mut p = problem.clone();
+        p.images.retain(|i| i.kind == ImageKind::Spine && i.view == 0);
+        p.device = None;
+        let msg = register(&p, &settings, &mut |_| {}).unwrap_err().to_string();
+        assert!(msg.contains("relative to the device needs device images"), "{msg}");
+        // Subtraction needs each view's spine image, of the same size.
+        let mut p = device_problem(&scene, &prepared);
+        let mut s = settings.clone();
+        s.subtract_spine = true;
+        let msg = register(&p, &s, &mut |_| {}).unwrap_err().to_string();
+        assert!(msg.contains("subtract_spine needs a spine image in view"), "{msg}");
+        let small = Image::zeros(4, 4);
+        for k in 0..2 {
+            p.images.push(IntraopImage {
+                image: &small,
+                geometry: camera(),
+                kind: ImageKind::Spine,
+                view: k,
+                config: 0,
+            });
+        }
+        let msg = register(&p, &s, &mut |_| {}).unwrap_err().to_string();
+        assert!(msg.contains("(subtract_spine)"), "{msg}");
     }
 }

@@ -11,18 +11,20 @@
 //! [`PipelineAssets`] (the CT, its labels and the device model, read from files) it is all
 //! [`register`] sees; ground truth stays in the world ([`crate::world`]).
 //!
-//! The steps (paper §II, Fig. 4):
-//! 1. each image is log-transformed (smoothed-max `I0`) and prepared (crop, pyramid);
+//! The steps (paper §II, Fig. 4), through [`foramen_registration::intraop::register`] (the code
+//! path of `foramen register`):
+//! 1. each image is log-transformed (smoothed-max `I0`);
 //! 2. the device's relative poses `T_{D0←Dj}` come from the tracker through the calibration
 //!    (`T^SF_Dj = T^SF_DF,j · T^DF_D`);
 //! 3. the multi-view device registration (eq. 1 per view, then eq. 2) from the nominal set-up
 //!    (`T_{Ck←D0} ≈ V_k^nom · T_{C0←RB}^nom · FK(q_0) · T^F_DF · T^DF_D`) gives `T_{C0←D0}` and
 //!    recovers the views `T_{Ck←C0}`;
-//! 4. optionally each configuration is registered on its own in every view (the device poses
-//!    the controller checks against the tracker);
-//! 5. the rigid spine (eq. 3) in the reference view from the plan's nominal placement carried
-//!    through the registered device (`T_{C0←CT} ≈ T_{C0←D0} · (FK(q_0) · T^F_D)⁻¹ · T^RB_CT,nom`),
-//!    then vertebra-by-vertebra (eq. 4) in every view;
+//! 4. the rigid spine (eq. 3) in the reference view, started relative to the registered device
+//!    from the plan's nominal placement (`T_{C0←CT} ≈ T_{C0←D0} · (FK(q_0) · T^F_D)⁻¹ ·
+//!    T^RB_CT,nom`), then vertebra-by-vertebra (eq. 4) in every view;
+//! 5. each side view refined on its spine and device images together, then the multi-view
+//!    device, each configuration on its own (the device poses the controller checks against the
+//!    tracker) and vertebra-by-vertebra again in the refined views;
 //! 6. the spine into the patient reference frame as the paper chains it:
 //!    `T^SF_CT,m = T^SF_D0 · T_{C0←D0}⁻¹ · T_{C0←CT,m}`, with `T^SF_D0` from the tracker and the
 //!    calibration.
@@ -42,14 +44,15 @@ use foramen_imaging::labels::{LabelTable, LabelVolume};
 use foramen_planning::{CheckConfig, PlanFile, check_plan};
 use foramen_registration::cmaes::StopReason;
 use foramen_registration::engine::{Outcome, RegistrationError};
-use foramen_registration::pipeline::{PreparedImage, Schedule};
+use foramen_registration::intraop::{
+    self, ImageKind as IntraopImageKind, IntraopDevice, IntraopImage, IntraopInit, IntraopProblem, IntraopSettings,
+    IntraopSpine, SpineInit, SpineObject,
+};
+use foramen_registration::pipeline::Schedule;
 use foramen_registration::preprocess::log_transform;
 use foramen_registration::se3;
-use foramen_registration::workflows::{self, VertebraSettings};
+use foramen_registration::workflows::VertebraSettings;
 use foramen_study::anatomy::Anatomy;
-
-/// The pixel pitch (mm) pyramid factors refer to: the CIOS Fusion detector's.
-const REFERENCE_PIXEL_MM: f64 = 0.194;
 
 /// Why the pipeline could not produce a result.
 #[derive(Debug, thiserror::Error)]
@@ -170,46 +173,36 @@ pub fn load_assets(ct_dir: &Path, plan_path: &Path) -> Result<(Plan, PipelineAss
     Ok((plan, PipelineAssets::new(anatomy, device)))
 }
 
-/// The registration's settings.
+/// The registration's settings: [`foramen_registration::intraop::register`]'s (the code path
+/// of `foramen register`) and the seed.
 #[derive(Clone, Debug, PartialEq)]
 pub struct PipelineSettings {
     /// Seed of every CMA-ES run.
     pub seed: u64,
-    /// Border crop at full resolution (px).
-    pub crop_px: usize,
-    /// DRR step of the device (mm).
-    pub device_step_mm: f64,
-    /// Per-view joint device registration (eq. 1).
-    pub device: Schedule,
-    /// Multi-view device refinement (eq. 2).
-    pub device_refine: Schedule,
-    /// Per-configuration device registration in every view (`None`: the device poses per
-    /// configuration are the registered `T_{C0←D0}` moved by the tracker's relative poses, so
-    /// the controller's tracker check sees only configuration 0's own disagreement, none).
-    pub device_check: Option<Schedule>,
-    /// Rigid spine (eq. 3) in the reference view.
-    pub rigid: Schedule,
-    /// Vertebra-by-vertebra (eq. 4) in every view.
-    pub vertebra: VertebraSettings,
+    /// The registration's settings.
+    pub intraop: IntraopSettings,
 }
 
 const DEG: f64 = core::f64::consts::PI / 180.0;
 
 impl PipelineSettings {
-    /// Fast settings for the simulated procedure on a 2-core machine: the standard two levels
-    /// (ds 0.125, 0.25) per device view, a fine multi-view level (ds 0.25), a fine level per
-    /// configuration, a coarse rigid spine, one fine level per vertebra; smaller populations
-    /// and generation limits than [`Schedule::standard`].
+    /// The simulated procedure's settings on a 2-core machine (docs/simulation.md): each device
+    /// image minus its view's spine image; per view the standard two levels (λ 12 × 40 coarse,
+    /// 30 fine generations); a fine multi-view level; each configuration on its own from a 0.5°
+    /// / 0.5 mm σ; a coarse rigid spine (4 mm DRR step) started from the registered device;
+    /// one fine level per vertebra from a 2° / 2 mm σ. The fine levels stop on a CMA-ES TolX
+    /// of 0.25 (original units, as xreg's: 0.25 mm of translation spread; the rotations' is
+    /// always met there, and the controller checks the final rotation spread itself).
     #[must_use]
     pub fn fast(seed: u64) -> Self {
         let std = Schedule::standard();
         let mut device = std.clone();
+        device.step_mm = 0.5;
         device.levels[0].population = 12;
         device.levels[0].max_iterations = 40;
         device.levels[1].max_iterations = 30;
-        let mut device_refine = std.clone();
+        let mut device_refine = device.clone();
         device_refine.levels.remove(0);
-        device_refine.levels[0].max_iterations = 30;
         let mut device_check = device_refine.clone();
         device_check.levels[0].sigma = [0.5 * DEG, 0.5 * DEG, 0.5 * DEG, 0.5, 0.5, 1.0];
         device_check.levels[0].max_iterations = 20;
@@ -221,51 +214,74 @@ impl PipelineSettings {
         let mut local = std.clone();
         local.levels.remove(0);
         local.levels[0].sigma = [2.0 * DEG, 2.0 * DEG, 2.0 * DEG, 2.0, 2.0, 4.0];
-        local.levels[0].max_iterations = 30;
-        // The fine levels also stop once every coordinate's search spread is below 0.25 (CMA-ES
-        // TolX in original units, as xreg's: 0.25 mm for translations; for rotations it is
-        // always met, and the controller checks the final rotation spread itself). With the
-        // standard TolX of 1e-2 (and TolFun 1e-4 or 1e-3) every final run of a seed-1
-        // procedure ended at its generation limit.
+        local.levels[0].max_iterations = 40;
         for s in [&mut device, &mut device_refine, &mut device_check, &mut local] {
             for l in &mut s.levels {
-                l.tol_x = l.tol_x.max(0.25);
+                if l.ds >= 0.25 {
+                    l.tol_x = l.tol_x.max(0.25);
+                }
             }
         }
-        Self {
-            seed,
-            crop_px: 50,
-            device_step_mm: 0.5,
-            device,
-            device_refine,
-            device_check: Some(device_check),
-            rigid,
-            vertebra: VertebraSettings {
-                schedule: local,
-                sweeps: 1,
-            },
-        }
+        let mut intraop = IntraopSettings::standard();
+        intraop.crop_px = 50;
+        intraop.device = device;
+        intraop.device_refine = device_refine;
+        intraop.device_per_config = Some(device_check);
+        intraop.rigid_spine = rigid;
+        intraop.vertebra = VertebraSettings {
+            schedule: local,
+            sweeps: 1,
+        };
+        intraop.subtract_spine = false;
+        // The view refinement: a coarse level (a side view recovered from the device alone
+        // was measured 1.5° off, its spine cost 0.96), then a fine one; DRR step 2 mm.
+        let mut view = std.clone();
+        view.step_mm = 2.0;
+        view.levels[0].population = 12;
+        view.levels[0].sigma = [2.0 * DEG, 2.0 * DEG, 2.0 * DEG, 4.0, 4.0, 8.0];
+        view.levels[0].max_iterations = 30;
+        view.levels[0].margin_mm = 15.0;
+        view.levels[0].step_factor = 1.0;
+        view.levels[1].sigma = [0.5 * DEG, 0.5 * DEG, 0.5 * DEG, 1.0, 1.0, 2.0];
+        view.levels[1].max_iterations = 30;
+        view.levels[1].tol_x = 0.25;
+        intraop.view_refine = Some(view);
+        Self { seed, intraop }
     }
 
     /// The smallest useful settings (tests): every level at ds 0.125 with a handful of
-    /// generations, no per-configuration check.
+    /// generations (the view refinement one such level), no per-configuration stage.
     #[must_use]
     pub fn tiny(seed: u64) -> Self {
         let mut s = Self::fast(seed);
+        let i = &mut s.intraop;
+        if let Some(v) = i.view_refine.as_mut() {
+            v.levels.truncate(1);
+        }
+        let view = i.view_refine.as_mut();
         for sch in [
-            &mut s.device,
-            &mut s.device_refine,
-            &mut s.rigid,
-            &mut s.vertebra.schedule,
-        ] {
+            &mut i.device,
+            &mut i.device_refine,
+            &mut i.rigid_spine,
+            &mut i.vertebra.schedule,
+        ]
+        .into_iter()
+        .chain(view)
+        {
             for l in &mut sch.levels {
                 l.ds = 0.125;
                 l.population = 8;
                 l.max_iterations = 12;
             }
         }
-        s.device_check = None;
+        i.device_per_config = None;
         s
+    }
+
+    /// The device's DRR step (mm) of the multi-view refinement.
+    #[must_use]
+    pub fn device_step_mm(&self) -> f64 {
+        self.intraop.device_refine.step_mm
     }
 }
 
@@ -276,7 +292,7 @@ pub struct PipelineOutput {
     pub device: Pose<Carm, Device>,
     /// The device's initial estimate per view, in that view's source frame (`T_{Ck←D0}`).
     pub device_init: Vec<Pose<Carm, Device>>,
-    /// The rigid spine's initial estimate `T_{C0←CT}`.
+    /// The rigid spine's initial estimate `T_{C0←CT}` (from the registered device).
     pub spine_init: Pose<Carm, Ct>,
     /// `T_{C0←Dj}` per configuration.
     pub device_per_config: Vec<Pose<Carm, Device>>,
@@ -289,7 +305,9 @@ pub struct PipelineOutput {
     /// The controller's result.
     pub result: RegistrationResult,
     /// Wall time of each stage (s; reported, never part of the result).
-    pub stage_seconds: Vec<(&'static str, f64)>,
+    pub stage_seconds: Vec<(String, f64)>,
+    /// Cost evaluations of each stage (CMA-ES and local refiner, every level).
+    pub stage_evaluations: Vec<(String, usize)>,
     /// Each final run (the multi-view device, each configuration, each vertebra): its name,
     /// why CMA-ES stopped, and its mean cost per view.
     pub finals: Vec<(String, StopReason, Vec<f64>)>,
@@ -302,15 +320,15 @@ struct Final<'a> {
     shot_view: Vec<usize>,
 }
 
-fn stage(stage: &'static str) -> impl Fn(RegistrationError) -> PipelineError {
-    move |source| PipelineError::Registration { stage, source }
-}
-
 fn as_carm(p: &Pose<CarmView, Device>) -> Pose<Carm, Device> {
     Pose::from_isometry(*p.isometry())
 }
 
-/// Runs the registration (module docs).
+/// Runs the registration (module docs) through [`intraop::register`], the code path of
+/// `foramen register`: the images log-transformed, the device's relative poses from the tracker,
+/// its initial estimates from the nominal set-up and the robot's kinematics, the spine's start
+/// from the registered device and the plan's nominal placement; then the result into the
+/// patient reference frame.
 ///
 /// # Errors
 /// [`PipelineError::Input`] for an inconsistent input, [`PipelineError::Registration`] when a
@@ -362,42 +380,40 @@ pub fn register(
         .validate()
         .map_err(|e| bad(format!("plan nominal_rb_from_ct: {e}")))?;
 
-    // 1. Images.
-    let g = &input.geometry;
-    let scale = ((REFERENCE_PIXEL_MM / g.pixel_mm * 1e6).round() / 1e6).min(1.0);
-    let mut factors = Vec::new();
-    for s in [
-        Some(&settings.device),
-        Some(&settings.device_refine),
-        settings.device_check.as_ref(),
-        Some(&settings.rigid),
-        Some(&settings.vertebra.schedule),
-    ]
-    .into_iter()
-    .flatten()
-    {
-        for f in s.factors() {
-            if !factors.contains(&f) {
-                factors.push(f);
-            }
-        }
-    }
-    let prep = |img: &Image, what: String| -> Result<PreparedImage, PipelineError> {
-        let li = log_transform(img).ok_or_else(|| bad(format!("{what}: no pixel above 1e-6, cannot log-transform")))?;
-        PreparedImage::new(&li, g, settings.crop_px, &factors, scale, Pose::identity_between())
-            .map_err(|e| bad(format!("{what}: {e}")))
+    // 1. Images: line integrals.
+    let li = |img: &Image, what: String| -> Result<Image, PipelineError> {
+        log_transform(img).ok_or_else(|| bad(format!("{what}: no pixel above 1e-6, cannot log-transform")))
     };
-    let mut device_images = Vec::with_capacity(views);
-    let mut spine_images = Vec::with_capacity(views);
+    let mut spine_li = Vec::with_capacity(views);
+    let mut device_li = Vec::with_capacity(views);
     for (k, v) in input.images.iter().enumerate() {
-        spine_images.push(prep(&v.spine, format!("view {k} spine image"))?);
-        device_images.push(
+        spine_li.push(li(&v.spine, format!("view {k} spine image"))?);
+        device_li.push(
             v.device
                 .iter()
                 .enumerate()
-                .map(|(j, im)| prep(im, format!("view {k} device image {j}")))
+                .map(|(j, im)| li(im, format!("view {k} device image {j}")))
                 .collect::<Result<Vec<_>, _>>()?,
         );
+    }
+    let mut images = Vec::new();
+    for k in 0..views {
+        images.push(IntraopImage {
+            image: &spine_li[k],
+            geometry: input.geometry,
+            kind: IntraopImageKind::Spine,
+            view: k,
+            config: 0,
+        });
+        for (j, image) in device_li[k].iter().enumerate() {
+            images.push(IntraopImage {
+                image,
+                geometry: input.geometry,
+                kind: IntraopImageKind::Device,
+                view: k,
+                config: j,
+            });
+        }
     }
 
     // 2. Relative configurations from the tracker.
@@ -408,7 +424,8 @@ pub fn register(
         .map(|p| sf_from_device[0].inverse() * *p)
         .collect();
 
-    // 3. Multi-view device from the nominal set-up.
+    // 3. Initial estimates: the device from the nominal set-up through the robot's forward
+    // kinematics; the spine relative to it from the plan's nominal placement.
     let kin = Kinematics::new(input.config.dh);
     let rb_from_device0 = kin.forward(&input.joints[0]) * flange_from_marker * marker_from_device;
     let c0_from_device_nominal = input.nominal_carm_from_rb * rb_from_device0;
@@ -417,121 +434,114 @@ pub fn register(
         .iter()
         .map(|v| as_carm(&(*v * c0_from_device_nominal)))
         .collect();
-    let model = &assets.device;
-    let prepared = &assets.device_prepared;
-    let mut single = settings.device.clone();
-    single.step_mm = settings.device_step_mm;
-    let mut refine = settings.device_refine.clone();
-    refine.step_mm = settings.device_step_mm;
-    let mut stage_seconds = Vec::new();
-    let clock = std::time::Instant::now();
-    let mv = workflows::multi_view_device(
-        &device_images,
-        prepared,
-        &model.rotation_centre,
-        &inits,
-        &relative,
-        &single,
-        &refine,
-        settings.seed,
-    )
-    .map_err(stage("multi-view device"))?;
-    stage_seconds.push(("multi-view device", clock.elapsed().as_secs_f64()));
-    let device = mv.device;
-    let refine_run = mv.runs.last().ok_or_else(|| bad("no device run".into()))?;
-    let mut finals: Vec<Final<'_>> = Vec::new();
-    if let Some(o) = refine_run.levels.last() {
-        finals.push(Final {
-            name: "multi-view device".into(),
-            outcome: o,
-            shot_view: (0..views).flat_map(|k| std::iter::repeat_n(k, configs)).collect(),
-        });
-    }
-
-    // 4. Each configuration on its own.
-    let mut device_per_config: Vec<Pose<Carm, Device>> = relative.iter().map(|r| device * *r).collect();
-    let mut check_runs = Vec::new();
-    let clock = std::time::Instant::now();
-    if let Some(check) = &settings.device_check {
-        let mut check = check.clone();
-        check.step_mm = settings.device_step_mm;
-        for (j, start) in device_per_config.iter_mut().enumerate() {
-            let imgs: Vec<Vec<PreparedImage>> = device_images.iter().map(|v| vec![v[j].clone()]).collect();
-            let r = workflows::device_in_views(
-                &imgs,
-                &mv.views,
-                prepared,
-                &model.rotation_centre,
-                *start,
-                &[Pose::identity()],
-                &check,
-                settings.seed.wrapping_add(2000 + j as u64),
-            )
-            .map_err(stage("device per configuration"))?;
-            *start = r.pose;
-            check_runs.push(r.run);
-        }
-    }
-    stage_seconds.push(("device per configuration", clock.elapsed().as_secs_f64()));
-    for (j, r) in check_runs.iter().enumerate() {
-        if let Some(o) = r.levels.last() {
-            finals.push(Final {
-                name: format!("device configuration {j}"),
-                outcome: o,
-                shot_view: (0..views).collect(),
-            });
-        }
-    }
-
-    // 5. Spine: rigid in the reference view, then vertebra by vertebra in every view.
-    let c0_from_ct_init = device * rb_from_device0.inverse() * rb_from_ct_nominal;
-    for (k, p) in spine_images.iter_mut().enumerate() {
-        p.view_from_ref = mv.views[k];
-    }
+    let d0_from_ct = rb_from_device0.inverse() * rb_from_ct_nominal;
     let anatomy = &assets.anatomy;
-    let verts = anatomy.objects();
-    let context = &anatomy.prepared_background;
-    let clock = std::time::Instant::now();
-    let rigid = workflows::rigid_spine(
-        &spine_images[..1],
-        &verts,
-        Some(context),
-        c0_from_ct_init,
-        &settings.rigid,
-        settings.seed.wrapping_add(1),
-    )
-    .map_err(stage("rigid spine"))?;
-    stage_seconds.push(("rigid spine", clock.elapsed().as_secs_f64()));
-    let clock = std::time::Instant::now();
-    let est = vec![rigid.pose; verts.len()];
-    let vbv = workflows::vertebra_by_vertebra(
-        &spine_images,
-        &verts,
-        Some((context, rigid.pose)),
-        &est,
-        &settings.vertebra,
-        settings.seed.wrapping_add(2),
-    )
-    .map_err(stage("vertebra by vertebra"))?;
-    stage_seconds.push(("vertebra by vertebra", clock.elapsed().as_secs_f64()));
-    // The last sweep's final level of each vertebra.
-    let per_vertebra = settings.vertebra.schedule.levels.len().max(1);
-    let last_sweep = (settings.vertebra.sweeps.max(1) - 1) * verts.len() * per_vertebra;
-    for (m, v) in anatomy.vertebrae.iter().enumerate() {
-        let last = last_sweep + (m + 1) * per_vertebra - 1;
-        if let Some(o) = vbv.run.levels.get(last) {
-            finals.push(Final {
-                name: v.name.clone(),
-                outcome: o,
-                shot_view: (0..views).collect(),
-            });
+    let problem = IntraopProblem {
+        images,
+        device: Some(IntraopDevice {
+            volume: &assets.device_prepared,
+            rotation_centre: assets.device.rotation_centre,
+        }),
+        configs: relative.clone(),
+        spine: Some(IntraopSpine {
+            vertebrae: anatomy
+                .vertebrae
+                .iter()
+                .zip(anatomy.objects())
+                .map(|(v, object)| SpineObject {
+                    name: v.name.clone(),
+                    object,
+                })
+                .collect(),
+            context: Some(&anatomy.prepared_background),
+        }),
+        init: IntraopInit {
+            device: inits.clone(),
+            spine: Some(SpineInit::RelativeToDevice(d0_from_ct)),
+        },
+        seed: settings.seed,
+    };
+    let r =
+        intraop::register(&problem, &settings.intraop, &mut |_| {}).map_err(|source| PipelineError::Registration {
+            stage: "intra-operative registration",
+            source,
+        })?;
+    let device = r
+        .device
+        .ok_or_else(|| bad("the registration found no device pose".into()))?;
+    let rigid_spine = r
+        .rigid_spine
+        .ok_or_else(|| bad("the registration found no spine pose".into()))?;
+    let vertebrae: Vec<Pose<Carm, Ct>> = r.vertebrae.iter().map(|(_, p)| *p).collect();
+    if vertebrae.len() != anatomy.vertebrae.len() || r.device_per_config.len() != configs {
+        return Err(bad(format!(
+            "the registration returned {} vertebrae and {} configurations for {} and {configs}",
+            vertebrae.len(),
+            r.device_per_config.len(),
+            anatomy.vertebrae.len()
+        )));
+    }
+
+    // The final runs: the multi-view device (every view and configuration), each
+    // configuration on its own (one shot per view), each vertebra (one shot per view, the
+    // reference view first as the images above are ordered).
+    let mut finals: Vec<Final<'_>> = Vec::new();
+    // The last stage of each name (with the view refinement, the device and vertebra stages
+    // run again in the refined views).
+    let last_of = |name: &str| r.stages.iter().rposition(|s| s.stage == name);
+    let wanted = [
+        "joint_device",
+        "multi_view_device",
+        "device_per_config",
+        "vertebra_by_vertebra",
+    ];
+    let mut order: Vec<usize> = wanted.iter().filter_map(|n| last_of(n)).collect();
+    order.sort_unstable();
+    for st in order.iter().map(|&i| &r.stages[i]) {
+        match st.stage.as_str() {
+            "multi_view_device" | "joint_device" => {
+                if let Some(o) = st.levels.last() {
+                    finals.push(Final {
+                        name: "multi-view device".into(),
+                        outcome: o,
+                        shot_view: (0..views).flat_map(|k| std::iter::repeat_n(k, configs)).collect(),
+                    });
+                }
+            }
+            "device_per_config" => {
+                let per = st.levels.len() / configs.max(1);
+                for j in 0..configs {
+                    if let Some(o) = st.levels.get((j + 1) * per.max(1) - 1) {
+                        finals.push(Final {
+                            name: format!("device configuration {j}"),
+                            outcome: o,
+                            shot_view: (0..views).collect(),
+                        });
+                    }
+                }
+            }
+            "vertebra_by_vertebra" => {
+                let n = anatomy.vertebrae.len();
+                let per = settings.intraop.vertebra.schedule.levels.len().max(1);
+                let last_sweep = st.levels.len().saturating_sub(n * per);
+                for (m, v) in anatomy.vertebrae.iter().enumerate() {
+                    if let Some(o) = st.levels.get(last_sweep + (m + 1) * per - 1) {
+                        finals.push(Final {
+                            name: v.name.clone(),
+                            outcome: o,
+                            shot_view: (0..views).collect(),
+                        });
+                    }
+                }
+            }
+            _ => {}
         }
     }
 
-    // 6. Into the patient reference frame.
+    // 4. Into the patient reference frame.
     let frames: Vec<Pose<Ct, Vertebra>> = anatomy.vertebrae.iter().map(|v| v.centroid_frame).collect();
     let (objects, device_in_sf) =
-        into_patient_frame(sf_from_device[0], &device, &vbv.pose, &frames, &device_per_config)?;
+        into_patient_frame(sf_from_device[0], &device, &vertebrae, &frames, &r.device_per_config)?;
     let metrics = metrics(&finals, views);
     let final_costs = finals
         .iter()
@@ -546,18 +556,19 @@ pub fn register(
     Ok(PipelineOutput {
         device,
         device_init: inits,
-        spine_init: c0_from_ct_init,
-        device_per_config,
-        views: mv.views,
-        rigid_spine: rigid.pose,
-        vertebrae: vbv.pose,
+        spine_init: device * d0_from_ct,
+        device_per_config: r.device_per_config.clone(),
+        views: r.views.clone(),
+        rigid_spine,
+        vertebrae,
         result: RegistrationResult {
             request_id: input.request_id,
             objects,
             device_in_sf,
             metrics,
         },
-        stage_seconds,
+        stage_seconds: r.stages.iter().map(|s| (s.stage.clone(), s.seconds)).collect(),
+        stage_evaluations: r.stages.iter().map(|s| (s.stage.clone(), s.evaluations)).collect(),
         finals: final_costs,
     })
 }

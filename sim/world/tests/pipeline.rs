@@ -22,7 +22,7 @@ fn plan_path() -> PathBuf {
 
 /// The whole default procedure (6 targets) with the fast settings; prints the report.
 #[test]
-#[ignore = "loads the example CT and runs the whole registration (111 s of CPU in release)"]
+#[ignore = "loads the example CT and runs the whole registration (188 s of CPU in release)"]
 fn pipeline_procedure_on_the_example_ct() {
     let t = std::time::Instant::now();
     let (plan, assets) = load_assets(&ct_dir(), &plan_path()).expect("example CT and plan");

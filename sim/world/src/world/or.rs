@@ -89,6 +89,9 @@ pub struct RegistrationReport {
     pub request_id: u32,
     /// Each vertebra's `T^SF_CT` at its centroid frame (`δ = G⁻¹·E`).
     pub vertebrae: Vec<ObjectError>,
+    /// Each vertebra's `T_{C0←CT,m}` in the reference view at its centroid frame (the
+    /// registration's own frame, before the chain through the device and the tracker).
+    pub vertebrae_in_carm: Vec<ObjectError>,
     /// The device `T_{C0←D0}` at its rotation centre, then `T^SF_Dj` per configuration.
     pub device: Vec<ObjectError>,
     /// Each recovered view `T_{Ck←C0}` (translation at the spine centre).
@@ -131,7 +134,9 @@ pub struct OperatingRoom {
     /// Wall time of the last registration (s; not part of any outcome).
     pub wall_s: f64,
     /// Wall time of each of its stages (s).
-    pub stage_seconds: Vec<(&'static str, f64)>,
+    pub stage_seconds: Vec<(String, f64)>,
+    /// Cost evaluations of each of its stages.
+    pub stage_evaluations: Vec<(String, usize)>,
     /// Its final runs: name, stop reason, mean cost per view.
     pub finals: Vec<(String, foramen_registration::cmaes::StopReason, Vec<f64>)>,
 }
@@ -293,6 +298,7 @@ impl Scenario {
             report: None,
             wall_s: 0.0,
             stage_seconds: Vec::new(),
+            stage_evaluations: Vec::new(),
             finals: Vec::new(),
         }));
         Ok(s)
@@ -376,7 +382,7 @@ impl Scenario {
                 geometry: &g,
                 objects: &objects,
             }];
-            let step = 0.5 * or.settings.registration.device_step_mm;
+            let step = 0.5 * or.settings.registration.device_step_mm();
             if let Some(d) = render_batch(&req, &DrrSettings { step_mm: step }).pop() {
                 for (a, b) in li.pixels.iter_mut().zip(&d.pixels) {
                     *a += *b;
@@ -501,11 +507,13 @@ impl Scenario {
         });
         let wall_s = wall.elapsed().as_secs_f64();
         let mut stages = Vec::new();
+        let mut evaluations = Vec::new();
         let mut finals = Vec::new();
         let report = match outcome {
             Ok(out) => {
                 let r = self.score(request_id, &out);
                 stages.clone_from(&out.stage_seconds);
+                evaluations.clone_from(&out.stage_evaluations);
                 finals.clone_from(&out.finals);
                 if let Some(or) = self.or.as_ref() {
                     self.pending.push((
@@ -518,6 +526,7 @@ impl Scenario {
             Err(e) => RegistrationReport {
                 request_id,
                 vertebrae: Vec::new(),
+                vertebrae_in_carm: Vec::new(),
                 device: Vec::new(),
                 views: Vec::new(),
                 init: Vec::new(),
@@ -529,6 +538,7 @@ impl Scenario {
             or.report = Some(report);
             or.wall_s = wall_s;
             or.stage_seconds = stages;
+            or.stage_evaluations = evaluations;
             or.finals = finals;
         }
     }
@@ -539,6 +549,7 @@ impl Scenario {
             return RegistrationReport {
                 request_id,
                 vertebrae: Vec::new(),
+                vertebrae_in_carm: Vec::new(),
                 device: Vec::new(),
                 views: Vec::new(),
                 init: Vec::new(),
@@ -588,6 +599,16 @@ impl Scenario {
             })
             .max_by(|x, y| x.mm.total_cmp(&y.mm));
         init.extend(worst);
+        let vertebrae_in_carm = a
+            .vertebrae
+            .iter()
+            .zip(&or.deformation)
+            .zip(&out.vertebrae)
+            .map(|((v, d), est)| {
+                let truth: Pose<Carm, Vertebra> = carm_from_ct * *d * v.centroid_frame;
+                error_of(format!("{} in C0", v.name), &truth, &(*est * v.centroid_frame))
+            })
+            .collect();
         for (j, (q, reg)) in configs.iter().zip(&out.result.device_in_sf).enumerate() {
             let truth: Pose<PatientRef, Device> =
                 self.rb_from_sf.inverse() * self.true_kin.forward(q) * flange_from_device;
@@ -623,6 +644,7 @@ impl Scenario {
         RegistrationReport {
             request_id,
             vertebrae,
+            vertebrae_in_carm,
             device,
             views,
             init,
