@@ -16,8 +16,9 @@
 //! is readable), `poll_*` returns what has arrived by `now`, and commands take `now`.
 //!
 //! Implementations: the simulated OR (`foramen-sim`); the real protocols (UR RTDE + URScript,
-//! NDI Combined API, DICOM C-STORE, OpenIGTLink: issue 8) will live beside these traits, each
-//! generic over its byte transport.
+//! NDI Combined API, DICOM C-STORE, OpenIGTLink) live beside these traits, each a sans-I/O
+//! codec plus a driver generic over its byte transport ([`transport`]); their emulators are in
+//! `foramen-emulators` (`sim/emulators`).
 //!
 //! [`RobotMode`]: foramen_controller::event::RobotMode
 #![forbid(unsafe_code)]
@@ -27,6 +28,7 @@ pub mod error;
 pub mod injector;
 pub mod robot;
 pub mod tracker;
+pub mod transport;
 
 pub use carm::{Carm, ImageRequest, XrayImage};
 pub use error::{DeviceError, ErrorKind, SimError};
