@@ -170,9 +170,10 @@ enum RegistrationArg {
 
 #[derive(clap::Args, Debug)]
 struct SimulateArgs {
-    /// Where registration results come from.
-    #[arg(long, value_enum, default_value_t = RegistrationArg::Perfect)]
-    registration: RegistrationArg,
+    /// Where registration results come from (default: the pipeline; with `--fault
+    /// bad-registration`, which replaces the registration's result, perfect).
+    #[arg(long, value_enum)]
+    registration: Option<RegistrationArg>,
     /// With `--registration pipeline`: the plan (made on the example CT).
     #[arg(long, default_value = "plans/example-ct.plan.json")]
     plan: PathBuf,
@@ -227,6 +228,19 @@ struct SimulateArgs {
     /// in simulated images, about a minute), `truth` (the true chain) or a calibration file.
     #[arg(long, default_value = "simulate")]
     calibration: calibrate_cmd::CalibrationSpec,
+}
+
+impl SimulateArgs {
+    /// The registration the run uses: the one asked for, else the pipeline, except with
+    /// `--fault bad-registration` (its wrong result replaces a perfect one).
+    fn registration(&self) -> RegistrationArg {
+        self.registration
+            .unwrap_or(if self.fault == Some(FaultArg::BadRegistration) {
+                RegistrationArg::Perfect
+            } else {
+                RegistrationArg::Pipeline
+            })
+    }
 }
 
 fn main() -> ExitCode {
@@ -537,7 +551,7 @@ fn scenario_config(args: &SimulateArgs, seed: u64) -> ScenarioConfig {
         pace: args.pace,
         ..ScenarioConfig::default()
     };
-    if args.registration == RegistrationArg::Pipeline {
+    if args.registration() == RegistrationArg::Pipeline {
         // The acquisition in the simulated OR (three views, three configurations each) and
         // the registration's 15 s latency come before the six targets: 600 s of simulated
         // time ended a measured seed-1 procedure in its last retraction.
@@ -552,11 +566,11 @@ fn scenario_config(args: &SimulateArgs, seed: u64) -> ScenarioConfig {
 fn simulate(args: &SimulateArgs) -> ExitCode {
     let mut all_ok = true;
     let mut errors = Vec::new();
-    if args.registration == RegistrationArg::Pipeline && args.fault == Some(FaultArg::BadRegistration) {
+    if args.registration == Some(RegistrationArg::Pipeline) && args.fault == Some(FaultArg::BadRegistration) {
         eprintln!("error: --fault bad-registration replaces the registration; it needs --registration perfect");
         return ExitCode::FAILURE;
     }
-    let pipeline = if args.registration == RegistrationArg::Pipeline {
+    let pipeline = if args.registration() == RegistrationArg::Pipeline {
         let dir = args
             .ct_dir
             .clone()
@@ -723,7 +737,7 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
                 plan: scenario.plan(),
                 plan_file: &plan_file,
                 post_op: &post_op,
-                registration: match args.registration {
+                registration: match args.registration() {
                     RegistrationArg::Perfect => "perfect (the true poses)",
                     RegistrationArg::Pipeline => "the pipeline on simulated X-rays",
                 },
@@ -884,9 +898,41 @@ fn print_report(o: &RunOutcome, wall_s: f64) {
         print_registration(r);
     }
     outln!("phase timeline:");
-    for (t, from, to) in &o.transitions {
-        outln!("  t={:8.3} s  {:?} -> {:?}", *t as f64 * 1e-9, from, to);
+    for line in timeline_lines(&o.transitions) {
+        outln!("{line}");
     }
+}
+
+/// The phase timeline as printed: each change of phase on its own line, and each run of steps
+/// within one phase (the acquisition's views and device configurations) folded into one line.
+fn timeline_lines<P: std::fmt::Debug + PartialEq>(transitions: &[(u64, P, P)]) -> Vec<String> {
+    let secs = |t: u64| t as f64 * 1e-9;
+    let mut out = Vec::new();
+    let mut i = 0;
+    while i < transitions.len() {
+        let (t, from, to) = &transitions[i];
+        if from != to {
+            out.push(format!("  t={:8.3} s  {from:?} -> {to:?}", secs(*t)));
+            i += 1;
+            continue;
+        }
+        let run = transitions[i..]
+            .iter()
+            .take_while(|(_, f, g)| f == from && g == from)
+            .count();
+        let last = transitions[i + run - 1].0;
+        out.push(if run == 1 {
+            format!("  t={:8.3} s  {from:?}: 1 step", secs(*t))
+        } else {
+            format!(
+                "  t={:8.3} s  {from:?}: {run} steps, the last at t={:.3} s",
+                secs(*t),
+                secs(last)
+            )
+        });
+        i += run;
+    }
+    out
 }
 
 /// What was injected and how the procedure ended against its documented end.
@@ -942,6 +988,59 @@ fn print_registration(r: &foramen_sim::RegistrationReport) {
             m.converged,
             m.spread_mm,
             m.spread_rad.to_degrees()
+        );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{Cli, Cmd, RegistrationArg, timeline_lines};
+    use clap::Parser;
+
+    fn registration_of(args: &[&str]) -> RegistrationArg {
+        match Cli::try_parse_from(args).expect("arguments").command {
+            Cmd::Simulate(a) => a.registration(),
+            _ => unreachable!("a simulate command"),
+        }
+    }
+
+    #[test]
+    fn the_default_procedure_runs_the_registration_pipeline() {
+        assert_eq!(registration_of(&["foramen", "simulate"]), RegistrationArg::Pipeline);
+        assert_eq!(
+            registration_of(&["foramen", "simulate", "--registration", "perfect"]),
+            RegistrationArg::Perfect
+        );
+        // The fault's wrong result replaces a perfect registration.
+        assert_eq!(
+            registration_of(&["foramen", "simulate", "--fault", "bad-registration"]),
+            RegistrationArg::Perfect
+        );
+        assert_eq!(
+            registration_of(&["foramen", "simulate", "--fault", "tracker-dropout"]),
+            RegistrationArg::Pipeline
+        );
+    }
+
+    #[test]
+    fn the_timeline_folds_steps_within_a_phase() {
+        let tr = [
+            (0, "Idle", "Acquire"),
+            (2_000_000_000, "Acquire", "Acquire"),
+            (2_500_000_000, "Acquire", "Acquire"),
+            (3_000_000_000, "Acquire", "Register"),
+            (4_000_000_000, "Register", "Register"),
+            (5_000_000_000, "Register", "Approach"),
+        ];
+        assert_eq!(
+            timeline_lines(&tr),
+            [
+                "  t=   0.000 s  \"Idle\" -> \"Acquire\"",
+                "  t=   2.000 s  \"Acquire\": 2 steps, the last at t=2.500 s",
+                "  t=   3.000 s  \"Acquire\" -> \"Register\"",
+                "  t=   4.000 s  \"Register\": 1 step",
+                "  t=   5.000 s  \"Register\" -> \"Approach\"",
+            ]
         );
     }
 }

@@ -256,7 +256,16 @@ fn the_cli_reports_the_fault_and_its_end() {
         ),
     ] {
         let out = Process::new(env!("CARGO_BIN_EXE_foramen"))
-            .args(["simulate", "--no-log", "--calibration", "truth", "--fault", name])
+            .args([
+                "simulate",
+                "--registration",
+                "perfect",
+                "--no-log",
+                "--calibration",
+                "truth",
+                "--fault",
+                name,
+            ])
             .output()
             .expect("foramen runs");
         let text = String::from_utf8_lossy(&out.stdout);

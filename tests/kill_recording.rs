@@ -186,7 +186,17 @@ fn sigkill_loses_at_most_the_open_chunk() {
     // 1. The paced run is killed once its file has grown past KILL_AFTER_BYTES.
     let pace = PACE.to_string();
     let mut victim = Proc::spawn(
-        &["simulate", "--seed", "3", "--pace", &pace, "--log", "killed.mcap"],
+        &[
+            "simulate",
+            "--registration",
+            "perfect",
+            "--seed",
+            "3",
+            "--pace",
+            &pace,
+            "--log",
+            "killed.mcap",
+        ],
         &dir.0,
     );
     let started = Instant::now();
@@ -219,7 +229,18 @@ fn sigkill_loses_at_most_the_open_chunk() {
     }
     // 2. The reference runs to completion in the background (started only now, so that its
     // fsyncs do not slow the killed run's writer thread down).
-    let reference_run = Proc::spawn(&["simulate", "--seed", "3", "--log", "ref.mcap"], &dir.0);
+    let reference_run = Proc::spawn(
+        &[
+            "simulate",
+            "--registration",
+            "perfect",
+            "--seed",
+            "3",
+            "--log",
+            "ref.mcap",
+        ],
+        &dir.0,
+    );
     let killed_bytes = std::fs::read(&killed).expect("read the killed file");
     assert!(killed_bytes.len() as u64 > KILL_AFTER_BYTES);
 

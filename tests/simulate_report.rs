@@ -17,7 +17,17 @@ fn three_seeded_procedures_meet_the_targets_and_their_reports_reproduce() {
     std::fs::create_dir_all(&dir).unwrap();
     let rep = dir.join("rep");
     let o = Command::new(BIN)
-        .args(["simulate", "--runs", "3", "--seed", "1", "--no-log", "--report"])
+        .args([
+            "simulate",
+            "--registration",
+            "perfect",
+            "--runs",
+            "3",
+            "--seed",
+            "1",
+            "--no-log",
+            "--report",
+        ])
         .arg(&rep)
         .output()
         .expect("run foramen simulate");
