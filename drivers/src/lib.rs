@@ -26,6 +26,7 @@
 pub mod carm;
 pub mod error;
 pub mod injector;
+pub mod ndi;
 pub mod robot;
 pub mod tracker;
 pub mod transport;
