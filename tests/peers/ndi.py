@@ -1,12 +1,16 @@
 """Real-peer check of the NDI emulator: PLUS's ndicapi (PyPI `ndicapi` 3.7.6, import name
 `ndicapy`) drives the Combined API over TCP the way scikit-surgerynditracker does.
 
-Usage: ndi.py PORT ROM_DEVICE ROM_PATIENT N_FRAMES
+Usage: ndi.py tcp PORT ROM_DEVICE ROM_PATIENT N_FRAMES
+       ndi.py serial TTY_PATH ROM_DEVICE ROM_PATIENT N_FRAMES
 
-Run by sim/emulators/tests/peer_ndi.rs against `foramen_emulators::ndi::NdiEmulator` on
-127.0.0.1:PORT. `ndiOpenNetwork` only opens a socket (ndicapi.cxx, ndiSocketOpen): no `ping`
-is run, so no ping shim is needed; the Rust test runs this script with an empty PATH to prove it
-(scikit-surgerynditracker's own `subprocess.call(['ping', ...])` is not used here).
+Run by sim/emulators/tests/peer_ndi.rs against `foramen_emulators::ndi::NdiEmulator`: over TCP
+on 127.0.0.1:PORT (`ndiOpenNetwork`, a Vega), or over a serial line (`ndiOpen` of a pty, a
+Spectra/Vicra), where it then sends `COMM` for 115200 8N1 as scikit-surgerynditracker does and
+ndicapi switches its end of the line after the OKAY. `ndiOpenNetwork` only opens a socket
+(ndicapi.cxx, ndiSocketOpen): no `ping` is run, so no ping shim is needed; the Rust test runs
+this script with an empty PATH to prove it (scikit-surgerynditracker's own
+`subprocess.call(['ping', ...])` is not used here).
 
 Prints one line per fact, for the Rust side to compare with the emulator's model:
   HANDLE <role index> <handle>
@@ -40,16 +44,23 @@ def command(dev, text, expect=None):
 
 
 def main():
-    if len(sys.argv) != 5:
-        fail("usage: ndi.py PORT ROM_DEVICE ROM_PATIENT N_FRAMES")
-    port = int(sys.argv[1])
-    roms = sys.argv[2:4]
-    n_frames = int(sys.argv[4])
+    if len(sys.argv) != 6 or sys.argv[1] not in ("tcp", "serial"):
+        fail("usage: ndi.py tcp PORT|serial TTY_PATH ROM_DEVICE ROM_PATIENT N_FRAMES")
+    mode, where = sys.argv[1], sys.argv[2]
+    roms = sys.argv[3:5]
+    n_frames = int(sys.argv[5])
 
-    dev = ndicapy.ndiOpenNetwork("127.0.0.1", port)
+    if mode == "tcp":
+        dev = ndicapy.ndiOpenNetwork("127.0.0.1", int(where))
+    else:
+        dev = ndicapy.ndiOpen(where)
     if not dev:
-        fail(f"ndiOpenNetwork(127.0.0.1, {port}) failed")
+        fail(f"opening {mode} {where} failed")
     command(dev, "INIT:", "OKAY")
+    if mode == "serial":
+        comm = f"COMM:{ndicapy.NDI_115200:d}{ndicapy.NDI_8N1:03d}{ndicapy.NDI_NOHANDSHAKE:d}"
+        command(dev, comm, "OKAY")
+        print(f"COMM {comm}")
 
     # The device refuses PINIT of a handle never requested (ERROR08): ndicapy raises OSError
     # for an ERRORxx reply, its message must carry our code. (An ERRORxx answering BX is
@@ -102,7 +113,10 @@ def main():
         time.sleep(0.004)
 
     command(dev, "TSTOP:", "OKAY")
-    ndicapy.ndiCloseNetwork(dev)
+    if mode == "tcp":
+        ndicapy.ndiCloseNetwork(dev)
+    else:
+        ndicapy.ndiClose(dev)
     print("DONE")
 
 

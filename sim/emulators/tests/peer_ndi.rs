@@ -1,9 +1,10 @@
 //! The NDI emulator against a real Combined API client: PLUS's ndicapi (PyPI `ndicapi` 3.7.6,
 //! `ndicapy`), run as `tests/peers/ndi.py` with the peers' venv. It opens the emulator with
-//! `ndiOpenNetwork("127.0.0.1", port)` (port 0 picked here, so tests may run in parallel),
-//! loads two tools from ROM files (`PHRQ`, `ndiPVWRFromFile`, `PINIT`, `PENA`), starts
-//! tracking and decodes BX replies; the transforms it decodes must be the emulator model's,
-//! the hidden tool must be MISSING, and the frame numbers must advance at 60 Hz.
+//! `ndiOpenNetwork("127.0.0.1", port)` (port 0 picked here, so tests may run in parallel), or
+//! with `ndiOpen` on a pty (then `COMM` to 115200), loads two tools from ROM files (`PHRQ`,
+//! `ndiPVWRFromFile`, `PINIT`, `PENA`), starts tracking and decodes BX replies; the transforms
+//! it decodes must be the emulator model's, the hidden tool must be MISSING, and the frame
+//! numbers must advance at 60 Hz.
 //!
 //! The script runs with an empty `PATH`: `ndiOpenNetwork` needs no `ping` (only
 //! scikit-surgerynditracker runs one), so no shim is installed.
@@ -59,17 +60,16 @@ fn parse_frame(rest: &str) -> Line {
     }
 }
 
-#[test]
-fn ndicapi_tracks_two_tools_from_the_emulator_and_decodes_its_transforms() {
+/// Runs `ndi.py <mode> <where>` against `emu` with the patient tool (handle 2) hidden, and
+/// checks what ndicapi decoded against the emulator's model; returns the script's output.
+fn run_and_check(emu: &NdiEmulator, mode: &str, place: &str) -> String {
     let py = python();
     let script = root().join("tests/peers/ndi.py");
-    let emu = NdiEmulator::start("127.0.0.1:0".parse().unwrap(), NdiEmulatorConfig::default()).unwrap();
-    // The second tool (the patient reference, handle 2) is hidden.
     emu.set_faults(NdiFaults {
         missing: vec![2],
         ..NdiFaults::default()
     });
-    let dir = std::env::temp_dir().join(format!("foramen-peer-ndi-{}", std::process::id()));
+    let dir = std::env::temp_dir().join(format!("foramen-peer-ndi-{}-{mode}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let roms = [dir.join("device.rom"), dir.join("patient.rom")];
     for (k, r) in roms.iter().enumerate() {
@@ -80,7 +80,7 @@ fn ndicapi_tracks_two_tools_from_the_emulator_and_decodes_its_transforms() {
     std::fs::create_dir_all(&empty_path).unwrap();
     let mut child = Command::new(&py)
         .arg(&script)
-        .arg(emu.local_addr().port().to_string())
+        .args([mode, place])
         .args(&roms)
         .arg("20")
         .env("PATH", &empty_path)
@@ -177,5 +177,30 @@ fn ndicapi_tracks_two_tools_from_the_emulator_and_decodes_its_transforms() {
     for c in ["INIT", "PHSR", "PHRQ", "PINIT", "PENA", "TSTART", "BX", "TSTOP"] {
         assert!(seen.iter().any(|s| s == c), "{c} not seen: {seen:?}");
     }
+    stdout
+}
+
+#[test]
+fn ndicapi_tracks_two_tools_over_tcp_and_decodes_the_models_transforms() {
+    let emu = NdiEmulator::start("127.0.0.1:0".parse().unwrap(), NdiEmulatorConfig::default()).unwrap();
+    let port = emu.local_addr().port().to_string();
+    run_and_check(&emu, "tcp", &port);
+    emu.shutdown();
+}
+
+#[cfg(unix)]
+#[test]
+fn ndicapi_tracks_over_a_serial_pty_after_comm_to_115200() {
+    use serialport::{SerialPort, TTYPort};
+    let (mut device_end, host_end) = TTYPort::pair().expect("a pty pair");
+    device_end.set_timeout(Duration::from_millis(20)).unwrap();
+    let path = host_end.name().expect("the pty's path");
+    let emu = NdiEmulator::start("127.0.0.1:0".parse().unwrap(), NdiEmulatorConfig::default()).unwrap();
+    emu.serve_serial(device_end).unwrap();
+    let out = run_and_check(&emu, "serial", &path);
+    assert!(out.contains("COMM COMM:50000"), "{out}");
+    assert!(emu.commands_seen().iter().any(|c| c == "COMM"));
+    assert_eq!(emu.serial_baud(), Some(115_200));
+    drop(host_end);
     emu.shutdown();
 }
