@@ -1,6 +1,10 @@
 //! The NDI tracker emulator: the Combined API over loopback TCP (a Vega) or a serial link (a
 //! Spectra/Vicra, tested on a pty), serving tracking frames from the simulated OR's tracker
 //! model ([`foramen_sim::Scenario::tracker_sample`]: its markers, its seeded noise, occlusion).
+//! Any [`FrameSource`] can stand in for it: [`NdiEmulator::start_with_source`] builds one in
+//! the model thread, e.g. an `Arc<Mutex<SimDevices>>` that another emulator (the UR-10's)
+//! shares, so the poses served follow that one world. (A [`Scenario`] itself is not `Send`,
+//! its step sink is a `Box<dyn StepSink>`, so it cannot be shared across threads.)
 //!
 //! One device, one model: the model thread measures one frame per 1/60 s of wall time (the
 //! frame counter) whatever the number of connections, and every connection reads the latest
@@ -43,17 +47,59 @@ use foramen_drivers::ndi::codec::{
 };
 use foramen_drivers::ndi::driver::BaudRate;
 use foramen_drivers::ndi::{ToolRole, Transform};
-use foramen_sim::{Scenario, ScenarioConfig};
+use foramen_sim::{Scenario, ScenarioConfig, SimDevices};
 
 /// Most port handles the emulated device allocates.
 pub const MAX_TOOLS: usize = 24;
 /// How long a connection thread waits in one read before checking for shutdown.
 const POLL: Duration = Duration::from_millis(20);
 
+/// Where the emulator's frames come from: the simulated OR's tracker.
+pub trait FrameSource {
+    /// The tracker frame measured at `measured_at_ns` (the emulator's clock: frame tick ×
+    /// 1/rate since the emulator started).
+    fn measure(&mut self, measured_at_ns: u64) -> TrackerSample;
+
+    /// Hides the device marker until measurement time `until_ns` (someone in the line of
+    /// sight); a source that cannot be told ignores it.
+    fn occlude_device_marker_until(&mut self, until_ns: u64) {
+        let _ = until_ns;
+    }
+}
+
+impl FrameSource for Scenario {
+    fn measure(&mut self, measured_at_ns: u64) -> TrackerSample {
+        self.tracker_sample(measured_at_ns)
+    }
+
+    fn occlude_device_marker_until(&mut self, until_ns: u64) {
+        self.occlude_until(until_ns);
+    }
+}
+
+impl FrameSource for SimDevices {
+    fn measure(&mut self, measured_at_ns: u64) -> TrackerSample {
+        SimDevices::measure(self, measured_at_ns)
+    }
+}
+
+/// A source shared with other users of the same world (another emulator, a test).
+impl<S: FrameSource> FrameSource for Arc<Mutex<S>> {
+    fn measure(&mut self, measured_at_ns: u64) -> TrackerSample {
+        lock(self).measure(measured_at_ns)
+    }
+
+    fn occlude_device_marker_until(&mut self, until_ns: u64) {
+        lock(self).occlude_device_marker_until(until_ns);
+    }
+}
+
 /// The emulator's settings.
 #[derive(Clone, Debug)]
 pub struct NdiEmulatorConfig {
-    /// The simulated OR whose tracker model is served (seed, noise, frame rate).
+    /// The simulated OR whose tracker model is served (seed, noise, frame rate); with
+    /// [`NdiEmulator::start_with_source`] only its frame rate and noise (the RMS error
+    /// reported) are used.
     pub scenario: ScenarioConfig,
     /// Roles of the tools in `PHRQ` order (a tool beyond the list is always missing).
     pub roles: Vec<ToolRole>,
@@ -174,12 +220,26 @@ pub struct NdiEmulator {
 }
 
 impl NdiEmulator {
-    /// Starts the model and a TCP server on `addr` (`127.0.0.1:0` picks a port); returns once
-    /// the first frame has been measured.
+    /// Starts the model (a [`Scenario`] built from `cfg.scenario`) and a TCP server on `addr`
+    /// (`127.0.0.1:0` picks a port); returns once the first frame has been measured.
     ///
     /// # Errors
     /// Binding the listener, or a model thread that failed to start.
     pub fn start(addr: SocketAddr, cfg: NdiEmulatorConfig) -> io::Result<Self> {
+        let scenario = cfg.scenario.clone();
+        Self::start_with_source(addr, cfg, move || Scenario::new(scenario))
+    }
+
+    /// As [`start`](Self::start), serving the frames of the source `make` builds in the model
+    /// thread (e.g. a clone of an `Arc<Mutex<SimDevices>>` shared with another emulator).
+    ///
+    /// # Errors
+    /// Binding the listener, or a model thread that failed to start.
+    pub fn start_with_source<S, F>(addr: SocketAddr, cfg: NdiEmulatorConfig, make: F) -> io::Result<Self>
+    where
+        S: FrameSource,
+        F: FnOnce() -> S + Send + 'static,
+    {
         let listener = TcpListener::bind(addr)?;
         listener.set_nonblocking(true)?;
         let addr = listener.local_addr()?;
@@ -198,7 +258,7 @@ impl NdiEmulator {
         let s = Arc::clone(&shared);
         let model = std::thread::Builder::new()
             .name("ndi-model".into())
-            .spawn(move || run_model(&s, cfg, &rx, &ready_tx))?;
+            .spawn(move || run_model(&s, &cfg, make(), &rx, &ready_tx))?;
         if ready_rx.recv_timeout(Duration::from_secs(10)).is_err() {
             shared.stop.store(true, Ordering::SeqCst);
             let _ = model.join();
@@ -311,19 +371,24 @@ impl Drop for NdiEmulator {
     }
 }
 
-fn run_model(shared: &Shared, cfg: NdiEmulatorConfig, rx: &Receiver<ModelCmd>, ready: &Sender<()>) {
+fn run_model<S: FrameSource>(
+    shared: &Shared,
+    cfg: &NdiEmulatorConfig,
+    mut source: S,
+    rx: &Receiver<ModelCmd>,
+    ready: &Sender<()>,
+) {
     let rate = cfg.scenario.tracker_rate_hz.max(1.0);
     let period = Duration::from_secs_f64(1.0 / rate);
-    let mut scenario = Scenario::new(cfg.scenario);
     let start = Instant::now();
     let mut tick: u64 = 0;
     while !shared.stop.load(Ordering::SeqCst) {
         while let Ok(ModelCmd::OccludeUntil(t)) = rx.try_recv() {
-            scenario.occlude_until(t);
+            source.occlude_device_marker_until(t);
         }
         tick += 1;
         let t_ns = (tick as f64 * 1e9 / rate) as u64;
-        let sample = scenario.tracker_sample(t_ns);
+        let sample = source.measure(t_ns);
         {
             let mut m = lock(&shared.model);
             m.history.push_back((tick, sample));

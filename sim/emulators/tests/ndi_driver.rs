@@ -1,6 +1,7 @@
 //! The Rust NDI driver against the NDI emulator, over loopback TCP and over a pty pair.
 
 use std::net::SocketAddr;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use foramen_drivers::ndi::HandleStatus;
@@ -9,7 +10,8 @@ use foramen_drivers::ndi::codec::Priority;
 use foramen_drivers::ndi::{NdiConfig, NdiError, NdiTracker, SystemStatus, ToolRole, connect_tcp};
 use foramen_drivers::transport::Transport;
 use foramen_drivers::{DeviceError, ErrorKind, Tracker};
-use foramen_emulators::ndi::{MeasurementVolume, NdiEmulator, NdiEmulatorConfig, NdiFaults};
+use foramen_emulators::ndi::{FrameSource, MeasurementVolume, NdiEmulator, NdiEmulatorConfig, NdiFaults};
+use foramen_sim::{Scenario, ScenarioConfig};
 
 fn loopback() -> SocketAddr {
     "127.0.0.1:0".parse().unwrap()
@@ -256,6 +258,57 @@ fn tools_outside_the_measurement_volume_are_missing_with_the_port_bit() {
     let p = m.device_marker.unwrap().translation;
     assert!(MeasurementVolume::POLARIS.contains(p), "{p:?}");
     emu.shutdown();
+}
+
+/// The world's state the test changes while the emulator serves it (as another emulator
+/// moving the same world would).
+#[derive(Default)]
+struct Blocked {
+    line_of_sight_blocked: bool,
+}
+
+/// The simulated OR's tracker, with the shared switch applied.
+struct Source {
+    scenario: Scenario,
+    blocked: Arc<Mutex<Blocked>>,
+}
+
+impl FrameSource for Source {
+    fn measure(&mut self, t: u64) -> foramen_controller::event::TrackerSample {
+        let mut s = self.scenario.tracker_sample(t);
+        if self.blocked.lock().unwrap().line_of_sight_blocked {
+            s.device_marker = None;
+        }
+        s
+    }
+}
+
+#[test]
+fn a_frame_source_shared_with_the_test_drives_the_served_frames() {
+    let blocked = Arc::new(Mutex::new(Blocked::default()));
+    let b = Arc::clone(&blocked);
+    let emu = NdiEmulator::start_with_source(loopback(), NdiEmulatorConfig::default(), move || Source {
+        scenario: Scenario::new(ScenarioConfig::default()),
+        blocked: b,
+    })
+    .unwrap();
+    let io = connect_tcp(emu.local_addr(), Duration::from_secs(2)).unwrap();
+    let mut d = NdiTracker::new(io, NdiConfig::default());
+    set_up(&mut d);
+    let t0 = Instant::now();
+    let s = next_sample(&mut d, t0);
+    assert!(s.device_marker.is_some());
+    assert_matches_model(&emu, &s);
+    // Someone steps into the line of sight in the shared world (not through the emulator).
+    blocked.lock().unwrap().line_of_sight_blocked = true;
+    let _ = next_sample(&mut d, t0);
+    let s = next_sample(&mut d, t0);
+    assert!(s.device_marker.is_none() && s.patient_marker.is_some());
+    assert_matches_model(&emu, &s);
+    emu.shutdown();
+    // The simulated devices can be shared the same way (`Arc<Mutex<SimDevices>>`).
+    fn shareable<T: FrameSource + Send>() {}
+    shareable::<Arc<Mutex<foramen_sim::SimDevices>>>();
 }
 
 #[test]
