@@ -25,6 +25,7 @@
 
 pub mod carm;
 pub mod error;
+pub mod igtl;
 pub mod injector;
 pub mod robot;
 pub mod tracker;
