@@ -2,8 +2,8 @@
 
 Connects an OpenIGTLinkClient to our OpenIGTLink endpoint (foramen_drivers::igtl, port in
 argv[1]), checks the TRANSFORM, POINT and IMAGE messages it receives against values written
-here independently of the Rust code, then sends a TRANSFORM and a STRING back, which the Rust
-test checks. Before connecting it prints the golden TRANSFORM (notes/drivers.md 4.1) as pyigtl
+here independently of the Rust code (and a header-version-2 STRING with metadata), then sends
+a TRANSFORM (header version 2, with metadata) and a STRING back, which the Rust test checks. Before connecting it prints the golden TRANSFORM (notes/drivers.md 4.1) as pyigtl
 packs it, "GOLDEN <hex>", for the Rust test to compare byte for byte with its encoder.
 Exit 0 when every check passed; otherwise "FAIL: ..." on stderr and exit 1.
 """
@@ -84,7 +84,13 @@ check(np.allclose(m[0:3, 2], [0, 0, 1]), f"xray normal\n{m}")
 # pyigtl turns the centre back into the origin (pixel 0, 0).
 check(np.allclose(m[0:3, 3], [31.5 * 0.194, 23.5 * 0.194, 1020], atol=1e-3), f"xray origin\n{m}")
 
-print("RECEIVED needle plan xray robot_ee_target", flush=True)
+# A header-version-2 STRING with a message id and metadata.
+s = wait("procedure")
+check(s.message_type == "STRING" and s.string == "registration done", f"procedure {s}")
+check(s.header_version == 2 and s.message_id == 7, f"procedure header {s.header_version} id {s.message_id}")
+check(s.metadata == {"phase": "registration", "view": "AP"}, f"procedure metadata {s.metadata}")
+
+print("RECEIVED needle plan xray robot_ee_target procedure", flush=True)
 
 # Back to the endpoint: a moved target (RAS: 90 degrees about z, (5, 6, 7)) and a command.
 moved = pyigtl.TransformMessage(
@@ -92,6 +98,9 @@ moved = pyigtl.TransformMessage(
     timestamp=2.25,
     device_name="slicer_target",
 )
+moved.header_version = 2
+moved.message_id = 42
+moved.metadata = {"frame": "RAS", "source": "pyigtl"}
 client.send_message(moved, wait=True)
 client.send_message(pyigtl.StringMessage("PAUSE at L4", device_name="cmd"), wait=True)
 print("SENT slicer_target cmd", flush=True)

@@ -166,8 +166,12 @@ impl FromSlicer {
             _ => None,
         }
     }
+}
 
-    fn from_message(msg: Message) -> Self {
+impl From<Message> for FromSlicer {
+    /// Classifies a decoded message (the extended header and metadata are dropped; use
+    /// [`SlicerLink::poll_message`] to keep them).
+    fn from(msg: Message) -> Self {
         let Message {
             device_name,
             timestamp,
@@ -482,10 +486,19 @@ impl<T: Transport> SlicerLink<T> {
     /// still decodes, after a bad header [`DecodeError::Desynchronised`] stays until a new
     /// connection); Slicer closed the connection; the socket fails.
     pub fn poll(&mut self) -> Result<Option<FromSlicer>, IgtlError> {
+        Ok(self.poll_message()?.map(FromSlicer::from))
+    }
+
+    /// As [`SlicerLink::poll`], the whole decoded message (header version 2's message id and
+    /// metadata included).
+    ///
+    /// # Errors
+    /// As [`SlicerLink::poll`].
+    pub fn poll_message(&mut self) -> Result<Option<Message>, IgtlError> {
         self.flush()?;
         loop {
             if let Some(result) = self.decoder.next_message() {
-                return Ok(Some(FromSlicer::from_message(result?)));
+                return Ok(Some(result?));
             }
             if self.closed {
                 return Err(IgtlError::Disconnected {

@@ -4,7 +4,8 @@
 //! The endpoint sends the golden TRANSFORM (notes/drivers.md §4.1), the needle pose, the plan
 //! and an X-ray; `tests/peers/igtl.py` checks them with pyigtl's decoder, prints pyigtl's own
 //! bytes of the golden TRANSFORM (compared here with our encoder's) and sends a TRANSFORM and a
-//! STRING back, which this test checks. pyigtl takes its port from argv, so the test uses an
+//! STRING back, which this test checks. One message each way has header version 2 (message id
+//! and metadata). pyigtl takes its port from argv, so the test uses an
 //! ephemeral port and needs no lock.
 
 use std::io::Read;
@@ -14,7 +15,10 @@ use std::time::{Duration, Instant};
 
 use foramen_controller::event::{ImageArrived, ImageKind};
 use foramen_drivers::XrayImage;
-use foramen_drivers::igtl::{Content, FromSlicer, Message, SlicerServer, Timestamp, Transform, encode};
+use foramen_drivers::igtl::codec::ENCODING_ASCII;
+use foramen_drivers::igtl::{
+    Content, Extended, FromSlicer, Message, MetaEntry, SlicerServer, StringBody, Timestamp, Transform, encode,
+};
 use foramen_geometry::nalgebra::{UnitQuaternion, Vector3};
 use foramen_geometry::{Carm, Ct, Line, NeedleTip, Point, Pose};
 use foramen_imaging::camera::CarmGeometry;
@@ -60,6 +64,14 @@ fn output(child: &mut Child) -> (String, String) {
         let _ = s.read_to_string(&mut err);
     }
     (out, err)
+}
+
+fn meta(key: &str, value: &str) -> MetaEntry {
+    MetaEntry {
+        key: key.to_owned(),
+        encoding: ENCODING_ASCII,
+        value: value.to_owned(),
+    }
 }
 
 fn hex(bytes: &[u8]) -> String {
@@ -122,14 +134,32 @@ fn pyigtl_receives_pose_plan_and_xray_and_sends_a_transform_and_a_string_back() 
     };
     let ct_from_carm: Pose<Ct, Carm> = Pose::identity_between();
     link.send_xray(6_000_000_000, &xray, &ct_from_carm).unwrap();
+    link.send(&Message {
+        device_name: "procedure".to_owned(),
+        timestamp: Timestamp::from_nanos(6_500_000_000),
+        extended: Some(Extended {
+            message_id: 7,
+            metadata: vec![meta("phase", "registration"), meta("view", "AP")],
+        }),
+        content: Content::String(StringBody {
+            encoding: ENCODING_ASCII,
+            text: "registration done".to_owned(),
+        }),
+    })
+    .unwrap();
 
     let mut moved = None;
     let mut command = None;
     while moved.is_none() || command.is_none() {
-        match link.poll() {
-            Ok(Some(m @ FromSlicer::Transform { .. })) => moved = Some(m),
-            Ok(Some(FromSlicer::String { device_name, text, .. })) => command = Some((device_name, text)),
-            Ok(Some(other)) => panic!("unexpected {other:?}"),
+        match link.poll_message() {
+            Ok(Some(msg)) => {
+                let extended = msg.extended.clone();
+                match FromSlicer::from(msg) {
+                    m @ FromSlicer::Transform { .. } => moved = Some((m, extended)),
+                    FromSlicer::String { device_name, text, .. } => command = Some((device_name, text)),
+                    other => panic!("unexpected {other:?}"),
+                }
+            }
             Ok(None) => {
                 assert!(
                     Instant::now() < deadline,
@@ -179,11 +209,22 @@ fn pyigtl_receives_pose_plan_and_xray_and_sends_a_transform_and_a_string_back() 
     assert_eq!(&theirs[100..116], "97c84a310984243c");
 
     // What pyigtl sent back: 90° about z and (5, 6, 7) in RAS; STRING "PAUSE at L4".
-    let Some(FromSlicer::Transform {
+    let Some((moved, extended)) = &moved else {
+        unreachable!()
+    };
+    // Header version 2 from pyigtl: message id and metadata in its order.
+    assert_eq!(
+        extended,
+        &Some(Extended {
+            message_id: 42,
+            metadata: vec![meta("frame", "RAS"), meta("source", "pyigtl")],
+        })
+    );
+    let FromSlicer::Transform {
         device_name,
         timestamp,
         ras,
-    }) = &moved
+    } = moved
     else {
         unreachable!()
     };
@@ -193,7 +234,7 @@ fn pyigtl_receives_pose_plan_and_xray_and_sends_a_transform_and_a_string_back() 
         ras.rows,
         [[0.0, -1.0, 0.0, 5.0], [1.0, 0.0, 0.0, 6.0], [0.0, 0.0, 1.0, 7.0]]
     );
-    let in_ct: Pose<Ct, NeedleTip> = moved.as_ref().unwrap().pose_in_ct().unwrap().unwrap();
+    let in_ct: Pose<Ct, NeedleTip> = moved.pose_in_ct().unwrap().unwrap();
     assert!((in_ct.translation() - Vector3::new(-5.0, -6.0, 7.0)).norm() < 1e-9);
     // S·Rz(90°)·S = Rz(90°): a rotation about the axis the flip keeps is unchanged.
     let expected_rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), core::f64::consts::FRAC_PI_2);
