@@ -197,10 +197,13 @@ impl From<Message> for FromSlicer {
     }
 }
 
-/// An LPS point as Slicer's RAS, `f32`.
+/// An LPS point or vector as Slicer's RAS, `f32` (a zero as 0.0, never -0.0).
+fn lps_to_ras(v: [f64; 3]) -> [f32; 3] {
+    [-v[0] as f32 + 0.0, -v[1] as f32 + 0.0, v[2] as f32 + 0.0]
+}
+
 fn ras(p: &Point<Ct>) -> [f32; 3] {
-    let [x, y, z] = p.to_array();
-    [-x as f32, -y as f32, z as f32]
+    lps_to_ras(p.to_array())
 }
 
 /// The POINT elements of a plan: `Entry_N` then `Target_N` for each line, N from 1, in RAS.
@@ -255,7 +258,7 @@ pub fn xray_image(
         });
     }
     let rot = ct_from_carm.rotation().to_rotation_matrix();
-    let flip = |v: [f64; 3]| [-v[0] as f32, -v[1] as f32, v[2] as f32];
+    let flip = lps_to_ras;
     let axis = |j: usize, scale: f64| flip([rot[(0, j)] * scale, rot[(1, j)] * scale, rot[(2, j)] * scale]);
     let centre_carm: Point<Carm> = Point::new(
         ((image.width as f64 - 1.0) / 2.0 - geometry.cu) * geometry.pixel_mm,
