@@ -24,6 +24,7 @@
 #![forbid(unsafe_code)]
 
 pub mod carm;
+pub mod dicom;
 pub mod error;
 pub mod injector;
 pub mod robot;

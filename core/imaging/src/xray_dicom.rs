@@ -77,6 +77,27 @@ pub fn read_dicom(path: &Path) -> Result<XrayImage, XrayIoError> {
         .open_file(path)
         .map_err(|e| bad(format!("not a readable DICOM file: {e}")))?;
     let ts = obj.meta().transfer_syntax().trim_end_matches('\0').trim().to_owned();
+    xray_from_dataset(&obj, &ts, path)
+}
+
+/// Reads an X-ray image from a dataset already in memory (e.g. received by a DICOM C-STORE),
+/// encoded in transfer syntax `transfer_syntax`, with the rules of [`read_dicom`]. `origin`
+/// names where the dataset came from in errors (a file, or a pseudo-path such as
+/// `c-store/<SOP instance UID>`).
+///
+/// # Errors
+/// As [`read_dicom`], naming `origin`.
+pub fn xray_from_dataset(
+    obj: &InMemDicomObject,
+    transfer_syntax: &str,
+    origin: &Path,
+) -> Result<XrayImage, XrayIoError> {
+    let path = origin;
+    let bad = |reason: String| XrayIoError::Dicom {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let ts = transfer_syntax.trim_end_matches('\0').trim().to_owned();
     if ![
         uids::IMPLICIT_VR_LITTLE_ENDIAN,
         uids::EXPLICIT_VR_LITTLE_ENDIAN,
