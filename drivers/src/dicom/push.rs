@@ -16,7 +16,9 @@
 //! ([`PushCarm::unsolicited`]) and kept as [`PushCarm::latest`] (for display, e.g. Slicer). A
 //! refused C-STORE (bad SOP class, missing geometry…) counts as the oldest open request's
 //! image, lost: that request is closed and `poll_image` returns the error (kind
-//! [`ErrorKind::Protocol`]), so the controller's image timeout is not needed to see it.
+//! [`ErrorKind::Protocol`]), so the controller's image timeout is not needed to see it; an
+//! association that breaks in the middle of a dataset likewise loses the oldest open request
+//! (error kind [`ErrorKind::Disconnected`]).
 
 use std::collections::VecDeque;
 use std::sync::mpsc::{Receiver, Sender, TryRecvError};
@@ -24,7 +26,7 @@ use std::sync::mpsc::{Receiver, Sender, TryRecvError};
 use foramen_controller::event::ImageArrived;
 
 use super::ReceivedImage;
-use super::scp::ScpEvent;
+use super::scp::{AssociationError, ScpEvent};
 use crate::{Carm, DeviceError, ErrorKind, ImageRequest, Nanos, XrayImage};
 
 /// What the push C-arm asks the operator (or the emulated C-arm) to do.
@@ -48,6 +50,15 @@ pub enum PushCarmError {
     /// Nobody receives the prompts any more (the operator console has gone).
     #[error("push C-arm: the operator prompt channel is closed")]
     PromptClosed,
+    /// The connection broke while an image was being received; the oldest open request
+    /// (`request_id`) is taken as lost.
+    #[error("push C-arm: the transfer for request {request_id:?} was cut off: {reason}")]
+    TransferLost {
+        /// The request it was matched to (none if no request was open).
+        request_id: Option<u32>,
+        /// The SCP's account of the broken association.
+        reason: String,
+    },
     /// A pushed image was refused; the request it answered (`request_id`) is lost.
     #[error("push C-arm: the image for request {request_id:?} was refused: {source}")]
     Refused {
@@ -60,9 +71,13 @@ pub enum PushCarmError {
 }
 
 impl DeviceError for PushCarmError {
+    /// A stopped source or prompt channel, or a transfer cut off, is a disconnection; a refused
+    /// image a protocol error. Both make the runtime treat the C-arm stream as stale.
     fn kind(&self) -> ErrorKind {
         match self {
-            PushCarmError::SourceClosed | PushCarmError::PromptClosed => ErrorKind::Disconnected,
+            PushCarmError::SourceClosed | PushCarmError::PromptClosed | PushCarmError::TransferLost { .. } => {
+                ErrorKind::Disconnected
+            }
             PushCarmError::Refused { .. } => ErrorKind::Protocol,
         }
     }
@@ -188,6 +203,20 @@ impl Carm for PushCarm {
                     return Err(PushCarmError::Refused {
                         request_id,
                         source: error,
+                    });
+                }
+                ScpEvent::AssociationFailed {
+                    peer,
+                    error:
+                        AssociationError::Lost {
+                            mid_transfer: true,
+                            reason,
+                        },
+                } => {
+                    let request_id = self.open.pop_front().map(|(_, r)| r.request_id);
+                    return Err(PushCarmError::TransferLost {
+                        request_id,
+                        reason: format!("{peer}: {reason}"),
                     });
                 }
                 ScpEvent::Echo { .. } | ScpEvent::AssociationFailed { .. } => {}

@@ -303,6 +303,16 @@ struct Transfer {
 }
 
 fn serve(stream: TcpStream, peer: SocketAddr, config: &ScpConfig, events: &Sender<ScpEvent>) {
+    // The listener keeps a clone of every socket (to close it on shutdown), so dropping the
+    // association does not close the connection: shut it down when the association ends.
+    let closer = stream.try_clone();
+    serve_association(stream, peer, config, events);
+    if let Ok(c) = closer {
+        let _ = c.shutdown(Shutdown::Both);
+    }
+}
+
+fn serve_association(stream: TcpStream, peer: SocketAddr, config: &ScpConfig, events: &Sender<ScpEvent>) {
     let mut options = ServerAssociationOptions::new()
         .accept_any()
         .ae_title(config.ae_title.clone())
@@ -697,6 +707,247 @@ fn on_pdv(
             let rsp = dimse::encode_store_rsp(message_id, &class, &instance, status.code(), comment.as_deref());
             let _ = events.send(event);
             Ok(Some((t.pc_id, rsp)))
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::io::{Read, Write};
+    use std::net::TcpStream;
+    use std::sync::mpsc::{Receiver, channel};
+    use std::time::Duration;
+
+    use proptest::prelude::*;
+
+    use super::{AssociationError, PduStream, ScpConfig, ScpEvent, StorageScp, serve_link};
+    use crate::dicom::dimse::{encode_echo_rq, encode_echo_rsp, encode_store_rq, encode_store_rsp};
+    use crate::dicom::test_data::{dataset_bytes, xa_object};
+    use crate::dicom::{DicomError, EXPLICIT_VR_LE, XA_IMAGE_STORAGE};
+    use crate::transport::{Step, Transcript};
+
+    /// A P-DATA-TF PDU with one value: type 04, reserved, `u32` BE length; the item: `u32` BE
+    /// length (2 + data), presentation context id, control header (bit 0 command, bit 1 last).
+    fn pdata(pc: u8, command: bool, last: bool, data: &[u8]) -> Vec<u8> {
+        let item_len = 2 + data.len() as u32;
+        let mut b = vec![0x04, 0];
+        b.extend_from_slice(&(4 + item_len).to_be_bytes());
+        b.extend_from_slice(&item_len.to_be_bytes());
+        b.push(pc);
+        b.push(u8::from(command) | (u8::from(last) << 1));
+        b.extend_from_slice(data);
+        b
+    }
+
+    const RELEASE_RQ: [u8; 10] = [0x05, 0, 0, 0, 0, 4, 0, 0, 0, 0];
+    const RELEASE_RP: [u8; 10] = [0x06, 0, 0, 0, 0, 4, 0, 0, 0, 0];
+    /// A-ABORT, source 2 (service provider), reason 0 (not specified).
+    const PROVIDER_ABORT: [u8; 10] = [0x07, 0, 0, 0, 0, 4, 0, 0, 2, 0];
+
+    fn play(steps: Vec<Step>) -> (Vec<ScpEvent>, Transcript) {
+        let (tx, rx) = channel();
+        let mut link = PduStream::new(Transcript::new(steps), 16_384);
+        serve_link(&mut link, "transcript", "CARM", &[(1, EXPLICIT_VR_LE.to_owned())], &tx);
+        drop(tx);
+        (rx.iter().collect(), link.transport().clone())
+    }
+
+    #[test]
+    fn transcript_echo_then_release() {
+        let (events, t) = play(vec![
+            Step::Reply(pdata(1, true, true, &encode_echo_rq(1))),
+            Step::Expect(pdata(1, true, true, &encode_echo_rsp(1))),
+            Step::Reply(RELEASE_RQ.to_vec()),
+            Step::Expect(RELEASE_RP.to_vec()),
+        ]);
+        assert!(t.is_done(), "{:?}", t.remaining());
+        assert!(
+            matches!(&events[..], [ScpEvent::Echo { calling_ae }] if calling_ae == "CARM"),
+            "{events:?}"
+        );
+    }
+
+    #[test]
+    fn transcript_store_in_fragments_gives_the_image_and_a_success_status() {
+        let ds = dataset_bytes(&xa_object(XA_IMAGE_STORAGE, "2.25.77"));
+        let (a, b) = ds.split_at(ds.len() / 2);
+        let (events, t) = play(vec![
+            Step::Reply(pdata(1, true, true, &encode_store_rq(3, XA_IMAGE_STORAGE, "2.25.77"))),
+            Step::Reply(pdata(1, false, false, a)),
+            Step::Reply(pdata(1, false, true, b)),
+            Step::Expect(pdata(
+                1,
+                true,
+                true,
+                &encode_store_rsp(3, XA_IMAGE_STORAGE, "2.25.77", 0, None),
+            )),
+            Step::Reply(RELEASE_RQ.to_vec()),
+            Step::Expect(RELEASE_RP.to_vec()),
+        ]);
+        assert!(t.is_done(), "{:?}", t.remaining());
+        let [ScpEvent::Stored { image, .. }] = &events[..] else {
+            panic!("{events:?}")
+        };
+        assert_eq!(image.sop_instance_uid, "2.25.77");
+        assert_eq!(image.xray.geometry.sdd_mm, 1020.0);
+        assert_eq!(image.xray.image.pixels[6 + 2], 102.0);
+    }
+
+    #[test]
+    fn transcript_a_bad_object_is_refused_with_a_status_naming_the_tag() {
+        let mut obj = xa_object(XA_IMAGE_STORAGE, "2.25.78");
+        obj.remove_element(dicom_dictionary_std::tags::IMAGER_PIXEL_SPACING);
+        let ds = dataset_bytes(&obj);
+        let (events, _) = play(vec![
+            Step::Reply(pdata(1, true, true, &encode_store_rq(4, XA_IMAGE_STORAGE, "2.25.78"))),
+            Step::Reply(pdata(1, false, true, &ds)),
+        ]);
+        let [ScpEvent::Refused { error, .. }, ScpEvent::AssociationFailed { .. }] = &events[..] else {
+            panic!("{events:?}")
+        };
+        assert!(matches!(error, DicomError::Image(_)), "{error}");
+        assert!(error.to_string().contains("ImagerPixelSpacing (0018,1164)"), "{error}");
+    }
+
+    #[test]
+    fn transcript_the_refusal_status_and_comment_are_on_the_wire() {
+        let mut obj = xa_object(XA_IMAGE_STORAGE, "2.25.79");
+        obj.remove_element(dicom_dictionary_std::tags::DISTANCE_SOURCE_TO_DETECTOR);
+        let ds = dataset_bytes(&obj);
+        let origin = "c-store from CARM, SOP instance 2.25.79";
+        let e = crate::dicom::decode_dataset(&ds, EXPLICIT_VR_LE, origin, None).expect_err("no SID");
+        let rsp = encode_store_rsp(5, XA_IMAGE_STORAGE, "2.25.79", 0xC001, Some(&e.to_string()));
+        let (events, t) = play(vec![
+            Step::Reply(pdata(1, true, true, &encode_store_rq(5, XA_IMAGE_STORAGE, "2.25.79"))),
+            Step::Reply(pdata(1, false, true, &ds)),
+            Step::Expect(pdata(1, true, true, &rsp)),
+            Step::Reply(RELEASE_RQ.to_vec()),
+            Step::Expect(RELEASE_RP.to_vec()),
+        ]);
+        assert!(t.is_done(), "{:?}", t.remaining());
+        assert!(matches!(&events[..], [ScpEvent::Refused { .. }]), "{events:?}");
+    }
+
+    fn one_failure(events: &[ScpEvent]) -> &AssociationError {
+        match events {
+            [ScpEvent::AssociationFailed { error, .. }] => error,
+            _ => panic!("{events:?}"),
+        }
+    }
+
+    #[test]
+    fn transcript_malformed_and_out_of_order_pdus_abort_with_typed_errors() {
+        // Data before any command.
+        let (events, t) = play(vec![
+            Step::Reply(pdata(1, false, true, &[0; 8])),
+            Step::Expect(PROVIDER_ABORT.to_vec()),
+        ]);
+        assert!(t.is_done());
+        assert!(matches!(one_failure(&events), AssociationError::OutOfOrder { .. }));
+        // A command while a dataset is still coming.
+        let (events, t) = play(vec![
+            Step::Reply(pdata(1, true, true, &encode_store_rq(1, XA_IMAGE_STORAGE, "2.25.1"))),
+            Step::Reply(pdata(1, false, false, &[0; 8])),
+            Step::Reply(pdata(1, true, true, &encode_echo_rq(2))),
+            Step::Expect(PROVIDER_ABORT.to_vec()),
+        ]);
+        assert!(t.is_done());
+        assert!(matches!(one_failure(&events), AssociationError::OutOfOrder { .. }));
+        // A command on a presentation context that was not accepted.
+        let (events, _) = play(vec![
+            Step::Reply(pdata(3, true, true, &encode_echo_rq(1))),
+            Step::Expect(PROVIDER_ABORT.to_vec()),
+        ]);
+        assert!(matches!(one_failure(&events), AssociationError::OutOfOrder { .. }));
+        // A command set that does not decode (CommandGroupLength wrong).
+        let mut cmd = encode_echo_rq(1);
+        cmd[8] ^= 1;
+        let (events, _) = play(vec![
+            Step::Reply(pdata(1, true, true, &cmd)),
+            Step::Expect(PROVIDER_ABORT.to_vec()),
+        ]);
+        assert!(
+            matches!(one_failure(&events), AssociationError::BadCommand(_)),
+            "{events:?}"
+        );
+        // An unknown PDU type.
+        let (events, _) = play(vec![
+            Step::Reply(vec![0x09, 0, 0, 0, 0, 2, 0, 0]),
+            Step::Expect(PROVIDER_ABORT.to_vec()),
+        ]);
+        assert!(
+            matches!(one_failure(&events), AssociationError::BadPdu { .. }),
+            "{events:?}"
+        );
+        // A PDU longer than the maximum.
+        let (events, _) = play(vec![Step::Reply(vec![0x04, 0, 0x7F, 0xFF, 0xFF, 0xFF])]);
+        assert!(
+            matches!(one_failure(&events), AssociationError::BadPdu { .. }),
+            "{events:?}"
+        );
+        // Truncated: the connection closes inside a PDU, in the middle of a C-STORE.
+        let mut cut = pdata(1, false, true, &[0; 40]);
+        cut.truncate(20);
+        let (events, _) = play(vec![
+            Step::Reply(pdata(1, true, true, &encode_store_rq(1, XA_IMAGE_STORAGE, "2.25.1"))),
+            Step::Reply(cut),
+        ]);
+        assert!(
+            matches!(one_failure(&events), AssociationError::Lost { mid_transfer: true, .. }),
+            "{events:?}"
+        );
+    }
+
+    fn next_event(rx: &Receiver<ScpEvent>) -> ScpEvent {
+        rx.recv_timeout(Duration::from_secs(10)).expect("an event")
+    }
+
+    #[test]
+    fn a_socket_that_sends_junk_instead_of_an_association_request_is_refused() {
+        let (tx, rx) = channel();
+        let scp = StorageScp::bind(
+            "127.0.0.1:0".parse().expect("addr"),
+            ScpConfig {
+                read_timeout: Duration::from_secs(5),
+                ..ScpConfig::default()
+            },
+            tx,
+        )
+        .expect("bind");
+        let mut s = TcpStream::connect(scp.local_addr()).expect("connect");
+        s.set_read_timeout(Some(Duration::from_secs(10))).expect("timeout");
+        s.write_all(&[0x04, 0, 0, 0, 0, 6, 0, 0, 0, 2, 1, 3]).expect("write");
+        let mut answer = Vec::new();
+        let _ = s.read_to_end(&mut answer);
+        match next_event(&rx) {
+            ScpEvent::AssociationFailed {
+                error: AssociationError::NotEstablished { .. },
+                ..
+            } => {}
+            other => panic!("{other:?}"),
+        }
+        assert!(
+            answer.first().is_some_and(|t| *t == 0x07 || *t == 0x03),
+            "answered with an A-ABORT or A-ASSOCIATE-RJ: {answer:?}"
+        );
+        scp.shutdown();
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 1000, ..ProptestConfig::default() })]
+        #[test]
+        fn fuzz_scp_pdu_stream_never_panics(bytes in proptest::collection::vec(any::<u8>(), 0..400)) {
+            let _ = play(vec![Step::Reply(bytes)]);
+        }
+
+        #[test]
+        fn fuzz_scp_store_mutated_never_panics(at in 0usize..10_000, v in any::<u8>(), cut in 0usize..300) {
+            let mut b = pdata(1, true, true, &encode_store_rq(3, XA_IMAGE_STORAGE, "2.25.7"));
+            b.extend(pdata(1, false, true, &dataset_bytes(&xa_object(XA_IMAGE_STORAGE, "2.25.7"))));
+            let n = b.len();
+            b[at % n] = v;
+            b.truncate(n - cut % n);
+            let _ = play(vec![Step::Reply(b)]);
         }
     }
 }

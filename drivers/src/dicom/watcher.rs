@@ -22,7 +22,7 @@ use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::time::SystemTime;
 
-use super::{DicomError, EXPLICIT_VR_LE, MAX_DATASET_LEN, ReceivedImage, check_lengths, decode_dataset};
+use super::{DicomError, MAX_DATASET_LEN, ReceivedImage, check_lengths, decode_dataset};
 
 /// A failure of the watcher or of one file.
 #[derive(Debug, thiserror::Error)]
@@ -150,6 +150,23 @@ pub fn read_file(path: &Path) -> Result<ReceivedImage, WatchError> {
     if bytes.len() > MAX_DATASET_LEN {
         return Err(not(format!("larger than the {MAX_DATASET_LEN}-byte cap")));
     }
+    read_part10(&bytes, path)
+}
+
+/// Reads the bytes of a DICOM Part 10 file (128-byte preamble, `DICM`, the file meta group,
+/// then the dataset; uncompressed, little endian) into an image; `path` names it in errors.
+///
+/// # Errors
+/// [`WatchError::NotDicom`] for a broken preamble or meta group, [`WatchError::Image`] for a
+/// dataset that is not a usable X-ray image.
+pub fn read_part10(bytes: &[u8], path: &Path) -> Result<ReceivedImage, WatchError> {
+    let not = |reason: String| WatchError::NotDicom {
+        path: path.to_path_buf(),
+        reason,
+    };
+    if bytes.len() > MAX_DATASET_LEN {
+        return Err(not(format!("larger than the {MAX_DATASET_LEN}-byte cap")));
+    }
     if bytes.len() < 144 || &bytes[128..132] != b"DICM" {
         return Err(not("no DICM magic at byte 128".to_owned()));
     }
@@ -168,7 +185,6 @@ pub fn read_file(path: &Path) -> Result<ReceivedImage, WatchError> {
         dicom_object::FileMetaTable::from_reader(&bytes[128..meta_end]).map_err(|e| not(format!("meta group: {e}")))?;
     let ts = meta.transfer_syntax().trim_end_matches(['\0', ' ']).to_owned();
     let origin = path.display().to_string();
-    let _ = EXPLICIT_VR_LE;
     Ok(decode_dataset(&bytes[meta_end..], &ts, &origin, None)?)
 }
 
@@ -244,6 +260,28 @@ mod tests {
         assert!(w.poll().expect("poll").is_empty());
         assert_eq!(w.poll().expect("poll").len(), 1);
         let _ = fs::remove_dir_all(&d);
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig { cases: 400, ..Default::default() })]
+        #[test]
+        fn fuzz_part10_never_panics(bytes in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..600)) {
+            let _ = super::read_part10(&bytes, std::path::Path::new("fuzz.dcm"));
+        }
+
+        #[test]
+        fn fuzz_part10_mutated_never_panics(at in 0usize..10_000, v in proptest::prelude::any::<u8>(), cut in 0usize..600) {
+            let mut b = Vec::new();
+            xa_object(XA_IMAGE_STORAGE, "2.25.9")
+                .with_meta(FileMetaTableBuilder::new().transfer_syntax(EXPLICIT_VR_LE))
+                .expect("meta")
+                .write_all(&mut b)
+                .expect("write");
+            let n = b.len();
+            b[at % n] = v;
+            b.truncate(n - cut % n);
+            let _ = super::read_part10(&b, std::path::Path::new("mutated.dcm"));
+        }
     }
 
     #[test]
