@@ -171,6 +171,23 @@ impl DicomError {
     }
 }
 
+impl DicomError {
+    /// A short account of the problem without the origin, for a C-STORE-RSP `ErrorComment`
+    /// (a LO of at most 64 characters: the tag and the problem come first).
+    #[must_use]
+    pub fn comment(&self) -> String {
+        match self {
+            DicomError::UnsupportedSopClass { uid, .. } => format!("SOP class {uid} is not accepted"),
+            DicomError::TooLarge { len, .. } => format!("dataset of {len} bytes is too large"),
+            DicomError::Unreadable { reason, .. } => format!("dataset does not parse: {reason}"),
+            DicomError::Mismatch { what, .. } => format!("{what} differs from the command's"),
+            DicomError::Image(XrayIoError::Dicom { reason, .. }) => reason.clone(),
+            DicomError::Image(e) => e.to_string(),
+            DicomError::TransferSyntax { uid, .. } => format!("transfer syntax {uid} is not supported"),
+        }
+    }
+}
+
 /// One X-ray image received (C-STORE) or picked up (folder), with what the geometry tags said.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ReceivedImage {

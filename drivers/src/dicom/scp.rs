@@ -697,7 +697,7 @@ fn on_pdv(
                 ),
                 Err(error) => (
                     error.status(),
-                    Some(error.to_string()),
+                    Some(error.comment()),
                     ScpEvent::Refused {
                         sop_instance_uid: instance.clone(),
                         error,
@@ -816,7 +816,7 @@ mod tests {
         let ds = dataset_bytes(&obj);
         let origin = "c-store from CARM, SOP instance 2.25.79";
         let e = crate::dicom::decode_dataset(&ds, EXPLICIT_VR_LE, origin, None).expect_err("no SID");
-        let rsp = encode_store_rsp(5, XA_IMAGE_STORAGE, "2.25.79", 0xC001, Some(&e.to_string()));
+        let rsp = encode_store_rsp(5, XA_IMAGE_STORAGE, "2.25.79", 0xC001, Some(&e.comment()));
         let (events, t) = play(vec![
             Step::Reply(pdata(1, true, true, &encode_store_rq(5, XA_IMAGE_STORAGE, "2.25.79"))),
             Step::Reply(pdata(1, false, true, &ds)),

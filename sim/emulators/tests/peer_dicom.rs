@@ -1,0 +1,95 @@
+//! Our DICOM Storage SCP against a real Storage SCU: pynetdicom 3.0.4 with pydicom 3.0.2 and
+//! numpy, run as `tests/peers/dicom.py` with the peers' venv. The script builds an XA image
+//! with its geometry tags, associates with the SCP (bound here on `127.0.0.1:0`, the actual
+//! port passed as argv, so tests may run in parallel), sends C-ECHO then C-STORE and checks
+//! that both answer 0x0000; this test checks what the SCP received: the pixels, the detector
+//! geometry, the source–patient distance and the positioner angles.
+
+use std::path::PathBuf;
+use std::process::Command;
+use std::sync::mpsc::channel;
+use std::time::Duration;
+
+use foramen_drivers::dicom::XA_IMAGE_STORAGE;
+use foramen_drivers::dicom::scp::{ScpConfig, ScpEvent, StorageScp};
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// The peers' interpreter: `$FORAMEN_PEERS_PYTHON` or `.venv-peers/bin/python`; a missing one
+/// fails the test (never a skip).
+fn python() -> PathBuf {
+    let p = std::env::var_os("FORAMEN_PEERS_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| root().join(".venv-peers/bin/python"));
+    assert!(
+        p.exists(),
+        "the real-peer Python venv is missing ({}): run scripts/setup-peers.sh",
+        p.display()
+    );
+    p
+}
+
+#[test]
+fn pynetdicom_echoes_and_stores_an_xa_image_that_our_scp_reads_whole() {
+    let (tx, rx) = channel();
+    let scp = StorageScp::bind(
+        "127.0.0.1:0".parse().expect("addr"),
+        ScpConfig {
+            read_timeout: Duration::from_secs(10),
+            ..ScpConfig::default()
+        },
+        tx,
+    )
+    .expect("bind");
+    let out = Command::new(python())
+        .arg(root().join("tests/peers/dicom.py"))
+        .arg(scp.local_addr().port().to_string())
+        .output()
+        .expect("run the peer");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success() && stdout.contains("PEER OK"),
+        "peer failed ({}):\n{stdout}\n{stderr}",
+        out.status
+    );
+    assert!(
+        stdout.contains("echo 0x0000") && stdout.contains("store 0x0000"),
+        "{stdout}"
+    );
+    let mut echoed = false;
+    let image = loop {
+        match rx.recv_timeout(Duration::from_secs(10)).expect("an SCP event") {
+            ScpEvent::Echo { calling_ae } => {
+                assert_eq!(calling_ae, "PYNETDICOM");
+                echoed = true;
+            }
+            ScpEvent::Stored { image, calling_ae } => {
+                assert_eq!(calling_ae, "PYNETDICOM");
+                break *image;
+            }
+            other => panic!("unexpected SCP event {other:?}"),
+        }
+    };
+    assert!(echoed, "the C-ECHO came first");
+    assert_eq!(image.sop_class_uid, XA_IMAGE_STORAGE);
+    assert_eq!(image.sop_instance_uid, "2.25.31415926535");
+    let g = image.xray.geometry;
+    assert_eq!((g.width, g.height, g.pixel_mm, g.sdd_mm), (64, 48, 0.154, 1150.0));
+    assert_eq!((g.cu, g.cv), (31.5, 23.5));
+    assert_eq!(image.sod_mm, Some(800.0));
+    let a = image.xray.metadata.positioner.expect("angles");
+    assert_eq!((a.primary_deg, a.secondary_deg), (-30.5, 2.0));
+    let px = &image.xray.image.pixels;
+    assert_eq!(px.len(), 64 * 48);
+    for v in 0..48 {
+        for u in 0..64 {
+            assert_eq!(px[v * 64 + u], (7 * u + 100 * v + 3) as f32, "pixel ({u}, {v})");
+        }
+    }
+    // The association was released cleanly: no failure event follows.
+    assert!(rx.recv_timeout(Duration::from_millis(300)).is_err());
+    scp.shutdown();
+}
