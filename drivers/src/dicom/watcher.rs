@@ -20,7 +20,13 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::fs;
 use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::time::SystemTime;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::Sender;
+use std::thread::JoinHandle;
+use std::time::{Duration, SystemTime};
+
+use super::scp::ScpEvent;
 
 use super::{DicomError, MAX_DATASET_LEN, ReceivedImage, check_lengths, decode_dataset};
 
@@ -125,6 +131,97 @@ impl FolderWatcher {
     #[must_use]
     pub fn taken(&self) -> usize {
         self.taken.len()
+    }
+}
+
+/// A [`FolderWatcher`] polling on its own thread and sending what it picks up as
+/// [`ScpEvent`]s (so that a [`PushCarm`](super::push::PushCarm) reads exported files as it
+/// reads pushed images): an image is [`ScpEvent::Stored`], a bad file [`ScpEvent::Refused`]
+/// (its [`WatchError`] as a [`DicomError`] naming the file). An unlistable folder is retried
+/// at the next poll. Dropping the handle (or [`WatcherThread::stop`]) stops and joins it.
+#[derive(Debug)]
+pub struct WatcherThread {
+    stop: Arc<AtomicBool>,
+    handle: Option<JoinHandle<()>>,
+}
+
+impl WatcherThread {
+    /// Polls `dir` every `period` on a new thread, sending to `events`.
+    ///
+    /// # Errors
+    /// The thread cannot be started.
+    pub fn spawn(dir: impl Into<PathBuf>, period: Duration, events: Sender<ScpEvent>) -> std::io::Result<Self> {
+        let mut watcher = FolderWatcher::new(dir);
+        let stop = Arc::new(AtomicBool::new(false));
+        let flag = stop.clone();
+        let handle = std::thread::Builder::new()
+            .name("dicom-watcher".into())
+            .spawn(move || {
+                while !flag.load(Ordering::SeqCst) {
+                    if let Ok(found) = watcher.poll() {
+                        for r in found {
+                            let event = match r {
+                                Ok(image) => ScpEvent::Stored {
+                                    image: Box::new(image),
+                                    calling_ae: "folder".to_owned(),
+                                },
+                                Err(e) => ScpEvent::Refused {
+                                    sop_instance_uid: String::new(),
+                                    error: e.into_dicom(),
+                                },
+                            };
+                            if events.send(event).is_err() {
+                                return;
+                            }
+                        }
+                    }
+                    std::thread::sleep(period);
+                }
+            })?;
+        Ok(Self {
+            stop,
+            handle: Some(handle),
+        })
+    }
+
+    /// Stops the thread and joins it.
+    pub fn stop(mut self) {
+        self.stop_and_join();
+    }
+
+    fn stop_and_join(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+impl Drop for WatcherThread {
+    fn drop(&mut self) {
+        self.stop_and_join();
+    }
+}
+
+impl WatchError {
+    /// This failure as a [`DicomError`] (an unreadable or non-DICOM file is
+    /// [`DicomError::Unreadable`] naming the file).
+    #[must_use]
+    pub fn into_dicom(self) -> DicomError {
+        match self {
+            WatchError::Image(e) => e,
+            other => {
+                let origin = match &other {
+                    WatchError::Dir { dir, .. } => dir.display().to_string(),
+                    WatchError::Io { path, .. } | WatchError::NotDicom { path, .. } => path.display().to_string(),
+                    WatchError::Image(_) => String::new(),
+                };
+                DicomError::Unreadable {
+                    origin,
+                    reason: other.to_string(),
+                }
+            }
+        }
     }
 }
 
@@ -282,6 +379,51 @@ mod tests {
             b.truncate(n - cut % n);
             let _ = super::read_part10(&b, std::path::Path::new("mutated.dcm"));
         }
+    }
+
+    #[test]
+    fn the_watcher_thread_feeds_the_push_carm() {
+        use crate::Carm;
+        use crate::dicom::push::PushCarm;
+        use foramen_controller::event::ImageKind;
+        let d = temp_dir("thread");
+        let (tx, rx) = std::sync::mpsc::channel();
+        let (ptx, _prx) = std::sync::mpsc::channel();
+        let mut carm = PushCarm::new(rx, ptx);
+        let w = super::WatcherThread::spawn(&d, std::time::Duration::from_millis(10), tx).expect("spawn");
+        let req = crate::ImageRequest {
+            request_id: 3,
+            view: 0,
+            kind: ImageKind::Spine,
+        };
+        carm.request_image(0, &req).expect("request");
+        fs::write(d.join("a-bad.dcm"), b"nope").expect("write");
+        write_xa(&d.join("b.dcm"), "2.25.4");
+        let t0 = std::time::Instant::now();
+        let e = loop {
+            match carm.poll_image(1) {
+                Err(e) => break e,
+                Ok(None) => {
+                    assert!(t0.elapsed().as_secs() < 10, "nothing picked up");
+                    std::thread::sleep(std::time::Duration::from_millis(5));
+                }
+                Ok(Some(i)) => panic!("the bad file came first in name order: {:?}", i.arrived),
+            }
+        };
+        assert!(e.to_string().contains("a-bad.dcm"), "{e}");
+        carm.request_image(2, &crate::ImageRequest { request_id: 4, ..req })
+            .expect("request");
+        let img = loop {
+            if let Some(i) = carm.poll_image(3).expect("poll") {
+                break i;
+            }
+            assert!(t0.elapsed().as_secs() < 10, "no image");
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        };
+        assert_eq!(img.arrived.request_id, 4);
+        assert_eq!(img.geometry.expect("geometry").sdd_mm, 1020.0);
+        w.stop();
+        let _ = fs::remove_dir_all(&d);
     }
 
     #[test]
