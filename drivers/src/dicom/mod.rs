@@ -582,6 +582,85 @@ mod tests {
         assert_eq!(e.status(), StoreStatus::CannotUnderstand);
     }
 
+    #[test]
+    fn every_accepted_storage_class_decodes() {
+        for (uid, name) in super::STORAGE_SOP_CLASSES {
+            let bytes = dataset_bytes(&xa_object(uid, "2.25.5"));
+            let r = decode_dataset(&bytes, EXPLICIT_VR_LE, "t", Some((uid, "2.25.5")));
+            assert!(r.is_ok(), "{name}: {r:?}");
+            let r = decode_dataset(&bytes, EXPLICIT_VR_LE, "t", None).expect("decodes");
+            assert_eq!(r.sop_class_uid, *uid);
+        }
+    }
+
+    #[test]
+    fn enhanced_xa_geometry_is_read_from_the_functional_groups() {
+        use dicom_core::value::{DataSetSequence, PrimitiveValue};
+        use dicom_core::{DataElement, VR};
+        use dicom_object::InMemDicomObject;
+        let enhanced = "1.2.840.10008.5.1.4.1.1.12.1.1";
+        let mut obj = xa_object(enhanced, "2.25.6");
+        for t in [
+            tags::DISTANCE_SOURCE_TO_DETECTOR,
+            tags::DISTANCE_SOURCE_TO_PATIENT,
+            tags::IMAGER_PIXEL_SPACING,
+            tags::POSITIONER_PRIMARY_ANGLE,
+            tags::POSITIONER_SECONDARY_ANGLE,
+        ] {
+            obj.remove_element(t);
+        }
+        let ds = |t, v: &str| DataElement::new(t, VR::DS, PrimitiveValue::from(v));
+        let seq = |t, item: InMemDicomObject| DataElement::new(t, VR::SQ, DataSetSequence::from(vec![item]));
+        let geometry = InMemDicomObject::from_element_iter([
+            ds(tags::DISTANCE_SOURCE_TO_DETECTOR, "1100"),
+            DataElement::new(
+                tags::DISTANCE_SOURCE_TO_ISOCENTER,
+                VR::FL,
+                PrimitiveValue::from(750.0f32),
+            ),
+        ]);
+        let measures = InMemDicomObject::from_element_iter([DataElement::new(
+            tags::IMAGER_PIXEL_SPACING,
+            VR::DS,
+            PrimitiveValue::Strs(dicom_core::smallvec::SmallVec::from_vec(vec![
+                "0.3".into(),
+                "0.3".into(),
+            ])),
+        )]);
+        let shared = InMemDicomObject::from_element_iter([
+            seq(tags::X_RAY_GEOMETRY_SEQUENCE, geometry),
+            seq(tags::PIXEL_MEASURES_SEQUENCE, measures),
+        ]);
+        let positioner = InMemDicomObject::from_element_iter([
+            ds(tags::POSITIONER_PRIMARY_ANGLE, "12.5"),
+            ds(tags::POSITIONER_SECONDARY_ANGLE, "-3"),
+        ]);
+        let frame = InMemDicomObject::from_element_iter([seq(tags::POSITIONER_POSITION_SEQUENCE, positioner)]);
+        obj.put(seq(tags::SHARED_FUNCTIONAL_GROUPS_SEQUENCE, shared));
+        obj.put(seq(tags::PER_FRAME_FUNCTIONAL_GROUPS_SEQUENCE, frame));
+        obj.put(DataElement::new(
+            tags::NUMBER_OF_FRAMES,
+            VR::IS,
+            PrimitiveValue::from("1"),
+        ));
+        let bytes = dataset_bytes(&obj);
+        let r = decode_dataset(&bytes, EXPLICIT_VR_LE, "t", None).expect("decodes");
+        let g = r.xray.geometry;
+        assert_eq!((g.sdd_mm, g.pixel_mm), (1100.0, 0.3));
+        assert_eq!(r.sod_mm, Some(750.0));
+        let a = r.xray.metadata.positioner.expect("angles");
+        assert_eq!((a.primary_deg, a.secondary_deg), (12.5, -3.0));
+        // In Implicit VR too (our length pre-check descends into the sequences by dictionary).
+        let mut implicit = Vec::new();
+        obj.write_dataset_with_ts(
+            &mut implicit,
+            &dicom_transfer_syntax_registry::entries::IMPLICIT_VR_LITTLE_ENDIAN.erased(),
+        )
+        .expect("writes");
+        let r = decode_dataset(&implicit, super::IMPLICIT_VR_LE, "t", None).expect("decodes implicit");
+        assert_eq!(r.xray.geometry.sdd_mm, 1100.0);
+    }
+
     proptest! {
         #![proptest_config(ProptestConfig { cases: 500, ..ProptestConfig::default() })]
         #[test]

@@ -13,8 +13,15 @@
 //!   ([`StoreStatus`]: 0x0122 unsupported SOP class, 0xA700 too large, 0xA900 the dataset's
 //!   UIDs differ from the command's, 0xC000 unreadable, 0xC001 not a usable X-ray) and an
 //!   `ErrorComment`; either way an [`ScpEvent`] goes to the channel;
-//! * a command that does not decode, data before a command, or an unknown DIMSE command →
-//!   A-ABORT and an [`ScpEvent::AssociationFailed`]; A-RELEASE-RQ → A-RELEASE-RP.
+//! * a PDU that does not parse or is not expected, a command that does not decode, data
+//!   before a command, a command while a dataset is arriving, an unknown DIMSE command →
+//!   A-ABORT and an [`ScpEvent::AssociationFailed`] with its [`AssociationError`]; A-RELEASE-RQ
+//!   → A-RELEASE-RP.
+//!
+//! Only the negotiation needs a socket (`dicom-ul`'s `establish` takes a `TcpStream`); the
+//! rest of an association is [`serve_link`], generic over a [`PduLink`]: the negotiated
+//! `dicom-ul` association, or a [`PduStream`] over any byte [`Transport`] (the transcript
+//! tests feed it exact PDU bytes and check the exact bytes it answers).
 //!
 //! Every socket has a read timeout; [`StorageScp::shutdown`] (and `Drop`) closes the open
 //! connections and joins every thread.
