@@ -218,6 +218,7 @@ fn a_dropped_association_is_a_lost_transfer_and_a_disconnected_carm() {
         }
     };
     assert_eq!(e.kind(), ErrorKind::Disconnected, "{e}");
+    assert!(e.kind().is_stale_stream(), "the runtime marks the C-arm stale");
     assert!(
         matches!(
             e,
