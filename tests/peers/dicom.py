@@ -1,6 +1,8 @@
 """Real-peer check of our DICOM Storage SCP (issue 8): pynetdicom 3.0.4 + pydicom 3.0.2 (+ numpy)
 build an X-Ray Angiographic image with its geometry tags and push it, C-ECHO then C-STORE, to the
-SCP at 127.0.0.1:<argv[1]>. The script checks that both statuses are 0x0000 and exits non-zero
+SCP at 127.0.0.1:<argv[1]>; then the same image as DX For Presentation (stored too) and as CT
+Image Storage (a class we do not store: refused with 0x0122 on the promiscuously accepted
+context). The script checks the statuses (0x0000, 0x0000, 0x0000, 0x0122) and exits non-zero
 otherwise; the Rust test (sim/emulators/tests/peer_dicom.rs) checks what the SCP received.
 
 Image: 64 columns x 48 rows, 16-bit unsigned MONOCHROME2, pixel (u, v) = 7*u + 100*v + 3;
@@ -11,19 +13,24 @@ import sys
 
 import numpy as np
 from pydicom.dataset import Dataset, FileMetaDataset
-from pydicom.uid import ExplicitVRLittleEndian, XRayAngiographicImageStorage
+from pydicom.uid import (
+    CTImageStorage,
+    DigitalXRayImageStorageForPresentation,
+    ExplicitVRLittleEndian,
+    XRayAngiographicImageStorage,
+)
 from pynetdicom.sop_class import Verification
 from pynetdicom import AE
 
 INSTANCE = "2.25.31415926535"
 
 
-def xa_dataset():
+def xa_dataset(sop_class=XRayAngiographicImageStorage, instance=INSTANCE):
     ds = Dataset()
     ds.file_meta = FileMetaDataset()
     ds.file_meta.TransferSyntaxUID = ExplicitVRLittleEndian
-    ds.SOPClassUID = XRayAngiographicImageStorage
-    ds.SOPInstanceUID = INSTANCE
+    ds.SOPClassUID = sop_class
+    ds.SOPInstanceUID = instance
     ds.StudyInstanceUID = INSTANCE + ".1"
     ds.SeriesInstanceUID = INSTANCE + ".2"
     ds.Modality = "XA"
@@ -53,6 +60,8 @@ def main():
     ae = AE(ae_title="PYNETDICOM")
     ae.add_requested_context(Verification)
     ae.add_requested_context(XRayAngiographicImageStorage, ExplicitVRLittleEndian)
+    ae.add_requested_context(DigitalXRayImageStorageForPresentation, ExplicitVRLittleEndian)
+    ae.add_requested_context(CTImageStorage, ExplicitVRLittleEndian)
     assoc = ae.associate("127.0.0.1", port, ae_title="FORAMEN")
     if not assoc.is_established:
         print("association not established", flush=True)
@@ -61,10 +70,14 @@ def main():
     echo_status = getattr(echo, "Status", None)
     store = assoc.send_c_store(xa_dataset())
     store_status = getattr(store, "Status", None)
+    dx = assoc.send_c_store(xa_dataset(DigitalXRayImageStorageForPresentation, INSTANCE + ".5"))
+    dx_status = getattr(dx, "Status", None)
+    ct = assoc.send_c_store(xa_dataset(CTImageStorage, INSTANCE + ".6"))
+    ct_status = getattr(ct, "Status", None)
     assoc.release()
-    print(f"echo 0x{echo_status:04X}" if echo_status is not None else "echo none", flush=True)
-    print(f"store 0x{store_status:04X}" if store_status is not None else "store none", flush=True)
-    ok = echo_status == 0x0000 and store_status == 0x0000
+    for name, st in [("echo", echo_status), ("store", store_status), ("dx", dx_status), ("ct", ct_status)]:
+        print(f"{name} 0x{st:04X}" if st is not None else f"{name} none", flush=True)
+    ok = echo_status == 0x0000 and store_status == 0x0000 and dx_status == 0x0000 and ct_status == 0x0122
     print("PEER OK" if ok else "PEER FAILED", flush=True)
     return 0 if ok else 1
 

@@ -2,16 +2,17 @@
 //! numpy, run as `tests/peers/dicom.py` with the peers' venv. The script builds an XA image
 //! with its geometry tags, associates with the SCP (bound here on `127.0.0.1:0`, the actual
 //! port passed as argv, so tests may run in parallel), sends C-ECHO then C-STORE and checks
-//! that both answer 0x0000; this test checks what the SCP received: the pixels, the detector
-//! geometry, the source–patient distance and the positioner angles.
+//! that both answer 0x0000, then stores the same image as DX (0x0000) and as CT (refused,
+//! 0x0122); this test checks what the SCP received: the pixels, the detector geometry, the
+//! source–patient distance and the positioner angles, and the CT refusal.
 
 use std::path::PathBuf;
 use std::process::Command;
 use std::sync::mpsc::channel;
 use std::time::Duration;
 
-use foramen_drivers::dicom::XA_IMAGE_STORAGE;
 use foramen_drivers::dicom::scp::{ScpConfig, ScpEvent, StorageScp};
+use foramen_drivers::dicom::{DicomError, XA_IMAGE_STORAGE};
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
@@ -55,10 +56,9 @@ fn pynetdicom_echoes_and_stores_an_xa_image_that_our_scp_reads_whole() {
         "peer failed ({}):\n{stdout}\n{stderr}",
         out.status
     );
-    assert!(
-        stdout.contains("echo 0x0000") && stdout.contains("store 0x0000"),
-        "{stdout}"
-    );
+    for line in ["echo 0x0000", "store 0x0000", "dx 0x0000", "ct 0x0122"] {
+        assert!(stdout.contains(line), "no {line:?} in:\n{stdout}");
+    }
     let mut echoed = false;
     let image = loop {
         match rx.recv_timeout(Duration::from_secs(10)).expect("an SCP event") {
@@ -88,6 +88,27 @@ fn pynetdicom_echoes_and_stores_an_xa_image_that_our_scp_reads_whole() {
         for u in 0..64 {
             assert_eq!(px[v * 64 + u], (7 * u + 100 * v + 3) as f32, "pixel ({u}, {v})");
         }
+    }
+    // The DX copy is stored, the CT one refused naming its SOP class.
+    match rx.recv_timeout(Duration::from_secs(10)).expect("the DX event") {
+        ScpEvent::Stored { image, .. } => {
+            assert_eq!(image.sop_class_uid, "1.2.840.10008.5.1.4.1.1.1.1");
+            assert_eq!(&image.xray.image.pixels, px);
+        }
+        other => panic!("DX: {other:?}"),
+    }
+    match rx.recv_timeout(Duration::from_secs(10)).expect("the CT event") {
+        ScpEvent::Refused {
+            sop_instance_uid,
+            error,
+        } => {
+            assert_eq!(sop_instance_uid, "2.25.31415926535.6");
+            assert!(
+                matches!(error, DicomError::UnsupportedSopClass { ref uid, .. } if uid == "1.2.840.10008.5.1.4.1.1.2"),
+                "{error}"
+            );
+        }
+        other => panic!("CT: {other:?}"),
     }
     // The association was released cleanly: no failure event follows.
     assert!(rx.recv_timeout(Duration::from_millis(300)).is_err());
