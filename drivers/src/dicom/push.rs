@@ -26,7 +26,7 @@ use std::sync::mpsc::{Receiver, Sender, TryRecvError};
 use foramen_controller::event::ImageArrived;
 
 use super::ReceivedImage;
-use super::scp::{AssociationError, ScpEvent};
+use super::scp::ScpEvent;
 use crate::{Carm, DeviceError, ErrorKind, ImageRequest, Nanos, XrayImage};
 
 /// What the push C-arm asks the operator (or the emulated C-arm) to do.
@@ -207,16 +207,13 @@ impl Carm for PushCarm {
                 }
                 ScpEvent::AssociationFailed {
                     peer,
-                    error:
-                        AssociationError::Lost {
-                            mid_transfer: true,
-                            reason,
-                        },
+                    error,
+                    image_lost: true,
                 } => {
                     let request_id = self.open.pop_front().map(|(_, r)| r.request_id);
                     return Err(PushCarmError::TransferLost {
                         request_id,
-                        reason: format!("{peer}: {reason}"),
+                        reason: format!("{peer}: {error}"),
                     });
                 }
                 ScpEvent::Echo { .. } | ScpEvent::AssociationFailed { .. } => {}

@@ -104,6 +104,8 @@ pub enum ScpEvent {
         peer: String,
         /// What happened.
         error: AssociationError,
+        /// Whether a C-STORE's dataset was being received (its image is lost).
+        image_lost: bool,
     },
 }
 
@@ -247,6 +249,7 @@ fn accept_loop(
                     let _ = events.send(ScpEvent::AssociationFailed {
                         peer: peer.to_string(),
                         error: AssociationError::TooMany { open: workers.len() },
+                        image_lost: false,
                     });
                     drop(stream);
                     continue;
@@ -264,6 +267,7 @@ fn accept_loop(
                             error: AssociationError::NotEstablished {
                                 reason: format!("socket set-up failed: {e}"),
                             },
+                            image_lost: false,
                         });
                         continue;
                     }
@@ -285,6 +289,7 @@ fn accept_loop(
                             error: AssociationError::NotEstablished {
                                 reason: format!("cannot start its thread: {e}"),
                             },
+                            image_lost: false,
                         });
                     }
                 }
@@ -341,6 +346,7 @@ fn serve_association(stream: TcpStream, peer: SocketAddr, config: &ScpConfig, ev
             let _ = events.send(ScpEvent::AssociationFailed {
                 peer: peer.to_string(),
                 error: AssociationError::NotEstablished { reason: e.to_string() },
+                image_lost: false,
             });
             return;
         }
@@ -506,10 +512,11 @@ pub fn serve_link<L: PduLink>(
     contexts: &[(u8, String)],
     events: &Sender<ScpEvent>,
 ) {
-    let failed = |error: AssociationError| {
+    let failed = |error: AssociationError, image_lost: bool| {
         let _ = events.send(ScpEvent::AssociationFailed {
             peer: peer.to_owned(),
             error,
+            image_lost,
         });
     };
     let mut command_bytes: Vec<u8> = Vec::new();
@@ -518,14 +525,17 @@ pub fn serve_link<L: PduLink>(
         let pdu = match link.receive_pdu() {
             Ok(p) => p,
             Err(AssociationError::Lost { reason, .. }) => {
-                failed(AssociationError::Lost {
-                    mid_transfer: transfer.is_some(),
-                    reason,
-                });
+                failed(
+                    AssociationError::Lost {
+                        mid_transfer: transfer.is_some(),
+                        reason,
+                    },
+                    transfer.is_some(),
+                );
                 return;
             }
             Err(e) => {
-                failed(e);
+                failed(e, transfer.is_some());
                 link.abort_link();
                 return;
             }
@@ -536,7 +546,7 @@ pub fn serve_link<L: PduLink>(
                     let reply = match on_pdv(pdv, &mut command_bytes, &mut transfer, contexts, calling_ae, events) {
                         Ok(reply) => reply,
                         Err(reason) => {
-                            failed(reason);
+                            failed(reason, transfer.is_some());
                             link.abort_link();
                             return;
                         }
@@ -551,30 +561,39 @@ pub fn serve_link<L: PduLink>(
                             }],
                         };
                         if let Err(e) = link.send_pdu(&rsp) {
-                            return failed(AssociationError::Lost {
-                                mid_transfer: false,
-                                reason: format!("cannot send the response: {e}"),
-                            });
+                            return failed(
+                                AssociationError::Lost {
+                                    mid_transfer: false,
+                                    reason: format!("cannot send the response: {e}"),
+                                },
+                                false,
+                            );
                         }
                     }
                 }
             }
             Pdu::ReleaseRQ => {
                 if transfer.is_some() {
-                    failed(AssociationError::ReleasedMidTransfer);
+                    failed(AssociationError::ReleasedMidTransfer, true);
                 }
                 let _ = link.send_pdu(&Pdu::ReleaseRP);
                 return;
             }
             Pdu::AbortRQ { source } => {
-                return failed(AssociationError::Aborted {
-                    by: format!("{source:?}"),
-                });
+                return failed(
+                    AssociationError::Aborted {
+                        by: format!("{source:?}"),
+                    },
+                    transfer.is_some(),
+                );
             }
             other => {
-                failed(AssociationError::BadPdu {
-                    reason: format!("unexpected {}", other.short_description()),
-                });
+                failed(
+                    AssociationError::BadPdu {
+                        reason: format!("unexpected {}", other.short_description()),
+                    },
+                    transfer.is_some(),
+                );
                 link.abort_link();
                 return;
             }
