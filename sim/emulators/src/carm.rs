@@ -8,7 +8,8 @@
 //!   uses the simulated C-arm's detector and views ([`CarmSettings`]) and the X-ray exposure
 //!   model of `foramen-imaging` on an analytic phantom (a bone cylinder, plus the injector as a
 //!   sphere in device images), so that tests need no CT.
-//! * **Object**: XA Image Storage, Explicit VR Little Endian, 16-bit unsigned `MONOCHROME2`
+//! * **Object**: XA Image Storage, in the transfer syntax the SCP chose (Explicit or Implicit
+//!   VR Little Endian, both proposed, Explicit first), 16-bit unsigned `MONOCHROME2`
 //!   pixels (as they are when they are integers in 0..=65535, else linearly rescaled with
 //!   `RescaleSlope`/`RescaleIntercept`), `DistanceSourceToDetector` = the SDD,
 //!   `DistanceSourceToPatient` = the source–isocentre distance, `ImagerPixelSpacing` = the
@@ -257,9 +258,6 @@ impl<C: Carm> CarmEmulator<C> {
             &uid,
             self.faults.corrupt_geometry,
         )?;
-        let mut dataset = Vec::new();
-        obj.write_dataset_with_ts(&mut dataset, &entries::EXPLICIT_VR_LITTLE_ENDIAN.erased())
-            .map_err(|e| CarmEmulatorError::Encode(e.to_string()))?;
         if let Some(d) = self.faults.delay {
             std::thread::sleep(d);
         }
@@ -268,12 +266,20 @@ impl<C: Carm> CarmEmulator<C> {
             addr: scp,
             reason: "the SCP accepted no presentation context for XA Image Storage".to_owned(),
         })?;
-        if pc.1 != EXPLICIT_VR_LE {
-            return Err(CarmEmulatorError::Associate {
-                addr: scp,
-                reason: format!("the SCP chose transfer syntax {}; the dataset is Explicit VR LE", pc.1),
-            });
-        }
+        // The dataset in the transfer syntax the SCP chose of the two proposed.
+        let ts = match pc.1.as_str() {
+            EXPLICIT_VR_LE => entries::EXPLICIT_VR_LITTLE_ENDIAN.erased(),
+            IMPLICIT_VR_LE => entries::IMPLICIT_VR_LITTLE_ENDIAN.erased(),
+            other => {
+                return Err(CarmEmulatorError::Associate {
+                    addr: scp,
+                    reason: format!("the SCP chose transfer syntax {other}, which was not proposed"),
+                });
+            }
+        };
+        let mut dataset = Vec::new();
+        obj.write_dataset_with_ts(&mut dataset, &ts)
+            .map_err(|e| CarmEmulatorError::Encode(e.to_string()))?;
         self.message_id = self.message_id.wrapping_add(1);
         let ex = |e: dicom_ul::association::Error| CarmEmulatorError::Exchange {
             addr: scp,
