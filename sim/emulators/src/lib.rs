@@ -14,3 +14,4 @@
 
 pub mod ndi;
 pub mod slicer;
+pub mod carm;
