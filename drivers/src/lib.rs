@@ -29,6 +29,7 @@ pub mod injector;
 pub mod robot;
 pub mod tracker;
 pub mod transport;
+pub mod ur;
 
 pub use carm::{Carm, ImageRequest, XrayImage};
 pub use error::{DeviceError, ErrorKind, SimError};

@@ -891,6 +891,14 @@ impl Scenario {
         self.dev.tick(now)
     }
 
+    /// The scenario's simulated devices (the true robot, tracker, injector and C-arm and the
+    /// truth they share), for an emulator that serves them over a device protocol and runs its
+    /// own schedule.
+    #[must_use]
+    pub fn into_devices(self) -> SimDevices {
+        self.dev
+    }
+
     /// Moves the patient (and its reference marker) by `offset` mm in the robot base frame.
     pub fn move_patient(&mut self, offset: Vector3<f64>) {
         self.dev.move_patient(offset);

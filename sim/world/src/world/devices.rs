@@ -127,6 +127,19 @@ impl SimDevices {
         self.rb_from_sf.inverse() * self.true_kin.forward(&self.q) * self.flange_from_tip
     }
 
+    /// The true joint positions (rad).
+    #[must_use]
+    pub fn joints(&self) -> [f64; 6] {
+        self.q
+    }
+
+    /// The true flange pose in the robot base (the true kinematics at the true joints): what
+    /// a robot controller reports as its TCP pose with no tool offset set.
+    #[must_use]
+    pub fn true_flange_pose(&self) -> Pose<RobotBase, Flange> {
+        self.true_kin.forward(&self.q)
+    }
+
     /// Advances the true robot by one control period with the last commanded velocity (zero
     /// once the `speedj` hold time has passed) and returns its state report.
     pub fn tick(&mut self, now: u64) -> RobotState {
