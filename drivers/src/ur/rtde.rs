@@ -258,7 +258,8 @@ pub fn field_type(name: &str, direction: Direction) -> Option<FieldType> {
             | "tool_analog_input1"
             | "tool_output_current"
             | "tool_temperature"
-            | "tcp_force_scalar" => Double,
+            | "tcp_force_scalar"
+            | "payload" => Double,
             "target_q"
             | "target_qd"
             | "target_qdd"
@@ -276,11 +277,12 @@ pub fn field_type(name: &str, direction: Direction) -> Option<FieldType> {
             | "target_TCP_speed"
             | "joint_temperatures"
             | "actual_joint_voltage"
-            | "ft_raw_wrench" => Vector6d,
+            | "ft_raw_wrench"
+            | "payload_inertia" => Vector6d,
             "actual_digital_input_bits" | "actual_digital_output_bits" => Uint64,
             "robot_mode" | "safety_mode" | "safety_status" | "tool_output_voltage" => Int32,
             "joint_mode" => Vector6Int32,
-            "actual_tool_accelerometer" | "elbow_position" | "elbow_velocity" => Vector3d,
+            "actual_tool_accelerometer" | "elbow_position" | "elbow_velocity" | "payload_cog" => Vector3d,
             "runtime_state"
             | "robot_status_bits"
             | "safety_status_bits"

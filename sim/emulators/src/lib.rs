@@ -11,3 +11,5 @@
 //! Ports are configurable everywhere (tests bind `127.0.0.1:0`), except for the peers that
 //! hard-code theirs (`ur-rtde`: 30004, 29999, 30003); tests that use those run serially.
 #![forbid(unsafe_code)]
+
+pub mod ur;
