@@ -1,0 +1,165 @@
+//! A real, independent client against our UR emulator: the Python `ur-rtde` 1.6.5 package
+//! (`RTDEReceiveInterface` and `DashboardClient`, run by tests/peers/ur.py with the venv that
+//! scripts/setup-peers.sh installs) reads the emulator's state over RTDE and the Dashboard;
+//! the test checks what it read against the emulator's own state.
+//!
+//! `RTDEReceiveInterface` hard-codes port 30004 (and `RTDEControlInterface` 29999 and 30003),
+//! so these tests bind the standard ports on 127.0.0.1, and they are serialised by [`PORTS`]
+//! (tests in one binary run on parallel threads; the ports can be held by one emulator at a
+//! time). They are the only tests that bind fixed ports.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use foramen_controller::kinematics::RobotModel;
+use foramen_emulators::ur::{UrEmulator, UrEmulatorConfig, UrEmulatorState};
+use foramen_sim::{Scenario, ScenarioConfig};
+
+/// The fixed ports 30004, 29999, 30002 and 30003 are one resource: one test holds them at a time.
+static PORTS: Mutex<()> = Mutex::new(());
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn python() -> PathBuf {
+    let p = root().join(".venv-peers/bin/python");
+    assert!(
+        p.exists(),
+        "the peers' Python venv is missing ({}): run scripts/setup-peers.sh",
+        p.display()
+    );
+    p
+}
+
+fn emulator() -> UrEmulator {
+    // The previous test's sockets may linger a moment after it dropped its emulator.
+    let t0 = Instant::now();
+    loop {
+        let dev = Scenario::new(ScenarioConfig {
+            robot: RobotModel::Ur10e,
+            ..ScenarioConfig::default()
+        })
+        .into_devices();
+        match UrEmulator::start(dev, &UrEmulatorConfig::standard_ports()) {
+            Ok(e) => return e,
+            Err(e) if t0.elapsed() < Duration::from_secs(5) => {
+                eprintln!("{e}; retrying");
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            Err(e) => panic!("{e} (is another UR emulator or URSim running on 127.0.0.1?)"),
+        }
+    }
+}
+
+/// Runs tests/peers/ur.py (at most 30 s) and returns its `key value...` lines.
+fn run_peer() -> BTreeMap<String, Vec<String>> {
+    let script = root().join("tests/peers/ur.py");
+    let mut child = Command::new(python())
+        .arg(&script)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start the Python peer");
+    let t0 = Instant::now();
+    loop {
+        if child.try_wait().unwrap().is_some() {
+            break;
+        }
+        if t0.elapsed() > Duration::from_secs(30) {
+            let _ = child.kill();
+            panic!("the Python peer ran for 30 s");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let out = child.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success(),
+        "the peer failed ({}):\n{stdout}\n{stderr}",
+        out.status
+    );
+    stdout
+        .lines()
+        .filter_map(|l| {
+            let mut w = l.splitn(2, ' ');
+            let k = w.next()?.to_string();
+            let rest = w.next().unwrap_or("");
+            Some((k, rest.split(' ').map(str::to_string).collect()))
+        })
+        .collect()
+}
+
+fn floats(m: &BTreeMap<String, Vec<String>>, k: &str) -> Vec<f64> {
+    m.get(k)
+        .unwrap_or_else(|| panic!("the peer printed no {k}: {m:?}"))
+        .iter()
+        .map(|v| v.parse().unwrap_or_else(|_| panic!("{k}: {v:?}")))
+        .collect()
+}
+
+fn int(m: &BTreeMap<String, Vec<String>>, k: &str) -> i64 {
+    floats(m, k)[0] as i64
+}
+
+fn text(m: &BTreeMap<String, Vec<String>>, k: &str) -> String {
+    m.get(k)
+        .unwrap_or_else(|| panic!("the peer printed no {k}: {m:?}"))
+        .join(" ")
+}
+
+fn check_state(m: &BTreeMap<String, Vec<String>>, st: &UrEmulatorState) {
+    assert_eq!(int(m, "connected"), 1);
+    assert_eq!(floats(m, "q"), st.q, "getActualQ");
+    assert_eq!(floats(m, "qd"), st.qd, "getActualQd");
+    assert_eq!(floats(m, "tcp"), st.tcp_pose, "getActualTCPPose");
+    let t = floats(m, "timestamp")[0];
+    let later = floats(m, "timestamp_later")[0];
+    assert!(t > 0.0 && t <= st.timestamp, "{t} vs the emulator's {}", st.timestamp);
+    assert!(later > t, "the stream runs: {t} then {later}");
+    // A 500 Hz stream: the timestamp is a whole number of 2 ms ticks.
+    assert!((t / 0.002 - (t / 0.002).round()).abs() < 1e-6, "{t}");
+    assert_eq!(int(m, "robot_mode"), i64::from(st.robot_mode));
+    assert_eq!(int(m, "safety_mode"), i64::from(st.safety_mode));
+    assert_eq!(int(m, "runtime_state"), i64::from(st.runtime_state));
+    assert_eq!(floats(m, "speed_scaling"), [1.0]);
+}
+
+#[test]
+fn ur_rtde_reads_the_emulators_state_over_rtde_and_the_dashboard() {
+    let _ports = PORTS.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    let emu = emulator();
+    let m = run_peer();
+    eprintln!("the peer read: {m:?}");
+    let st = emu.state();
+    check_state(&m, &st);
+    assert_eq!(st.robot_mode, 7);
+    assert_eq!(int(&m, "robot_status"), 1, "powered, no program running");
+    assert_eq!(int(&m, "safety_status_bits"), 1, "normal mode");
+    assert_eq!(int(&m, "protective_stopped"), 0);
+    assert_eq!(int(&m, "dash_connected"), 1);
+    assert!(text(&m, "dash_robotmode").contains("RUNNING"), "{m:?}");
+    assert!(text(&m, "dash_safetymode").contains("NORMAL"), "{m:?}");
+    assert!(text(&m, "dash_polyscope").contains("5.12.0"), "{m:?}");
+    assert_eq!(int(&m, "dash_running"), 0);
+    assert!(emu.stats().rtde_connections >= 1);
+}
+
+#[test]
+fn ur_rtde_sees_a_protective_stop() {
+    let _ports = PORTS.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    let emu = emulator();
+    emu.protective_stop();
+    let m = run_peer();
+    eprintln!("the peer read: {m:?}");
+    let st = emu.state();
+    check_state(&m, &st);
+    assert_eq!(st.safety_mode, 3);
+    assert_eq!(int(&m, "protective_stopped"), 1, "isProtectiveStopped");
+    assert_ne!(int(&m, "safety_status_bits") & (1 << 2), 0);
+    assert!(text(&m, "dash_safetymode").contains("PROTECTIVE_STOP"), "{m:?}");
+}
