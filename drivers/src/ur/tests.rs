@@ -439,3 +439,36 @@ proptest! {
         fuzz_body(&frame);
     }
 }
+
+/// The body of the `dashboard_reply` fuzz target: the Dashboard client on arbitrary reply
+/// bytes (greeting, `robotmode` reply, `safetymode` reply); never panics.
+pub fn fuzz_dashboard_body(data: &[u8]) {
+    let a = data.len() / 3;
+    let b = 2 * data.len() / 3;
+    let t = Transcript::new([
+        Step::Reply(data[..a].to_vec()),
+        Step::Expect(b"robotmode\n".to_vec()),
+        Step::Reply(data[a..b].to_vec()),
+        Step::Expect(b"safetymode\n".to_vec()),
+        Step::Reply(data[b..].to_vec()),
+    ]);
+    if let Ok(mut d) = Dashboard::new(t) {
+        let _ = d.robot_mode();
+        let _ = d.safety_mode();
+    }
+}
+
+proptest! {
+    #[test]
+    fn fuzz_dashboard_reply_never_panics(data in proptest::collection::vec(any::<u8>(), 0..300)) {
+        fuzz_dashboard_body(&data);
+    }
+
+    #[test]
+    fn fuzz_dashboard_reply_never_panics_on_near_valid_lines(
+        mode in "[A-Z_ ]{0,24}", sep in prop::sample::select(vec!["\n", "\r\n", "", "\0"]),
+    ) {
+        let data = format!("Connected: Universal Robots Dashboard Server\nRobotmode: {mode}{sep}Safetymode: {mode}{sep}");
+        fuzz_dashboard_body(data.as_bytes());
+    }
+}

@@ -1502,12 +1502,13 @@ fn script_conn(shared: &Arc<Shared>, mut stream: TcpStream) {
 
 fn serve_script(shared: &Shared, stream: &mut TcpStream) -> io::Result<()> {
     stream.set_read_timeout(Some(POLL))?;
-    let mut buf: Vec<u8> = Vec::new();
+    // URScript is ASCII; bytes that are not UTF-8 become U+FFFD (per chunk).
+    let mut buf = String::new();
     let mut chunk = [0u8; 8192];
     while !shared.stopping() {
         match stream.read(&mut chunk) {
             Ok(0) => return Ok(()),
-            Ok(n) => buf.extend_from_slice(&chunk[..n]),
+            Ok(n) => buf.push_str(&String::from_utf8_lossy(&chunk[..n])),
             Err(e)
                 if matches!(
                     e.kind(),
@@ -1519,11 +1520,7 @@ fn serve_script(shared: &Shared, stream: &mut TcpStream) -> io::Result<()> {
             Err(e) => return Err(e),
         }
         loop {
-            let valid = match std::str::from_utf8(&buf) {
-                Ok(s) => s,
-                Err(e) => std::str::from_utf8(&buf[..e.valid_up_to()]).unwrap_or(""),
-            };
-            match scan_script(valid) {
+            match scan_script(&buf) {
                 ScriptScan::Program { foramen, consumed, .. } => {
                     let mut st = lock(&shared.state);
                     if foramen {

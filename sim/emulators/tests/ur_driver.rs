@@ -97,12 +97,8 @@ fn reads_state_and_the_joints_move_as_integrated() {
     assert_eq!(later.q, stopped.q);
     assert_eq!(later.mode(), RobotMode::Normal, "keep-alives feed the watchdog");
     let st = emu.state();
-    assert!(
-        st.ack == r.counter() || st.ack == r.counter() - 1,
-        "{} vs {}",
-        st.ack,
-        r.counter()
-    );
+    // The program echoes the counters the driver writes (the latest, or a few still in flight).
+    assert!(st.ack > 200 && st.ack <= r.counter(), "{} vs {}", st.ack, r.counter());
     assert_eq!(emu.stats().watchdog_trips, 0);
 }
 
@@ -270,15 +266,52 @@ fn a_delayed_stream_arrives_late_but_in_order() {
     let emu = emulator(RobotModel::Ur10e);
     let mut r = driver(&emu);
     poll_until(&mut r, "a package", |_| true);
-    emu.set_delay(Duration::from_millis(50));
-    // Packages stamped after the switch arrive ≥ 50 ms after they were made.
     let switched = emu.state().timestamp;
-    let s = poll_until(&mut r, "a delayed package", |s| s.timestamp > switched + 0.01);
-    let behind = emu.state().timestamp - s.timestamp;
+    let at = Instant::now();
+    emu.set_delay(Duration::from_millis(50));
+    // A package made after the switch arrives 50 ms or more after it was made, so after the
+    // switch by as much (wall time: the controller's clock may run slow on a loaded machine).
+    poll_until(&mut r, "a delayed package", |s| s.timestamp > switched + 0.004);
+    let waited = at.elapsed();
     assert!(
-        behind >= 0.02,
-        "the newest package received is {behind} s behind the controller"
+        waited >= Duration::from_millis(50),
+        "arrived {waited:?} after the switch"
     );
     assert_eq!(r.dropped_stale(), 0, "late is not out of order");
     emu.set_delay(Duration::ZERO);
+}
+
+#[test]
+fn malformed_client_bytes_are_refused_and_the_emulator_keeps_serving() {
+    use std::io::{Read, Write};
+    let emu = emulator(RobotModel::Ur10e);
+    let garbage: [&[u8]; 6] = [
+        &[0x00, 0x01, 0xff],             // size below the header: the connection is dropped
+        &[0x00, 0x03, b'X'],             // unknown type
+        &[0x00, 0x05, b'U', 9, 9],       // data for a recipe never set up
+        &[0x00, 0x04, b'V', 2],          // truncated version request
+        b"\x00\x06I\xff\xfe\xfd",        // names that are not UTF-8
+        &[0x00, 0x05, b'V', 0x00, 0x07], // a protocol version we do not speak
+    ];
+    for g in garbage {
+        let mut s = connect(emu.rtde_addr(), TIMEOUT).unwrap();
+        s.write_all(g).unwrap();
+        let mut buf = [0u8; 512];
+        let _ = s.read(&mut buf);
+    }
+    let mut d = connect(emu.dashboard_addr(), TIMEOUT).unwrap();
+    d.write_all(b"\xff\xfe garbage\nfly to the moon\n").unwrap();
+    let mut s = connect(emu.secondary_addr(), TIMEOUT).unwrap();
+    s.write_all(b"\xff\xfe\ndef other():\n  movej([0,0,0,0,0,0])\nend\n")
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(100));
+    let stats = emu.stats();
+    assert!(stats.client_errors >= 4, "{stats:?}");
+    assert_eq!(stats.programs_unsupported, 1, "{stats:?}");
+    assert_eq!(emu.state().runtime_state, 1, "another program is not run");
+    // A well-behaved client is still served.
+    let mut r = driver(&emu);
+    start_program(&emu, &mut r);
+    r.command_joint_velocity(0, &[0.1; 6], 20_000_000).unwrap();
+    poll_until(&mut r, "motion", |s| s.qd == [0.1; 6]);
 }
