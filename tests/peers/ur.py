@@ -33,6 +33,12 @@ line("protective_stopped", int(r.isProtectiveStopped()))
 line("speed_scaling", repr(r.getSpeedScaling()))
 time.sleep(0.05)
 line("timestamp_later", repr(r.getTimestamp()))
+# `ur.py samples N`: N more (timestamp, qd, q) readings 10 ms apart, while the Rust test drives
+# the joints through our driver.
+if len(sys.argv) == 3 and sys.argv[1] == "samples":
+    for _ in range(int(sys.argv[2])):
+        time.sleep(0.01)
+        line("sample", repr(r.getTimestamp()), *map(repr, r.getActualQd()), *map(repr, r.getActualQ()))
 r.disconnect()
 
 d = dashboard_client.DashboardClient("127.0.0.1")

@@ -55,11 +55,14 @@ fn emulator() -> UrEmulator {
     }
 }
 
-/// Runs tests/peers/ur.py (at most 30 s) and returns its `key value...` lines.
-fn run_peer() -> BTreeMap<String, Vec<String>> {
+/// Runs tests/peers/ur.py with `args` (at most 30 s; `during` is called in a loop while it
+/// runs) and returns its `key value...` lines (a repeated key keeps its last line; `sample`
+/// lines are returned apart).
+fn run_peer_with(args: &[&str], mut during: impl FnMut()) -> (BTreeMap<String, Vec<String>>, Vec<Vec<f64>>) {
     let script = root().join("tests/peers/ur.py");
     let mut child = Command::new(python())
         .arg(&script)
+        .args(args)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -73,7 +76,7 @@ fn run_peer() -> BTreeMap<String, Vec<String>> {
             let _ = child.kill();
             panic!("the Python peer ran for 30 s");
         }
-        std::thread::sleep(Duration::from_millis(20));
+        during();
     }
     let out = child.wait_with_output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
@@ -83,7 +86,12 @@ fn run_peer() -> BTreeMap<String, Vec<String>> {
         "the peer failed ({}):\n{stdout}\n{stderr}",
         out.status
     );
-    stdout
+    let samples = stdout
+        .lines()
+        .filter_map(|l| l.strip_prefix("sample "))
+        .map(|l| l.split(' ').map(|v| v.parse().unwrap()).collect())
+        .collect();
+    let map = stdout
         .lines()
         .filter_map(|l| {
             let mut w = l.splitn(2, ' ');
@@ -91,7 +99,12 @@ fn run_peer() -> BTreeMap<String, Vec<String>> {
             let rest = w.next().unwrap_or("");
             Some((k, rest.split(' ').map(str::to_string).collect()))
         })
-        .collect()
+        .collect();
+    (map, samples)
+}
+
+fn run_peer() -> BTreeMap<String, Vec<String>> {
+    run_peer_with(&[], || std::thread::sleep(Duration::from_millis(20))).0
 }
 
 fn floats(m: &BTreeMap<String, Vec<String>>, k: &str) -> Vec<f64> {
@@ -162,4 +175,45 @@ fn ur_rtde_sees_a_protective_stop() {
     assert_eq!(int(&m, "protective_stopped"), 1, "isProtectiveStopped");
     assert_ne!(int(&m, "safety_status_bits") & (1 << 2), 0);
     assert!(text(&m, "dash_safetymode").contains("PROTECTIVE_STOP"), "{m:?}");
+}
+
+#[test]
+fn ur_rtde_sees_the_joints_our_driver_moves_as_integrated() {
+    use foramen_controller::event::RobotMode;
+    use foramen_drivers::Robot;
+    use foramen_drivers::ur::{UrConfig, UrRobot, connect, upload_script};
+    let _ports = PORTS.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    let emu = emulator();
+    let timeout = Duration::from_secs(2);
+    let mut r = UrRobot::new(connect(emu.rtde_addr(), timeout).unwrap(), UrConfig::default()).unwrap();
+    upload_script(&mut connect(emu.realtime_addr(), timeout).unwrap()).unwrap();
+    let t0 = Instant::now();
+    while r.last_status().is_none_or(|s| s.mode() != RobotMode::Normal) {
+        let _ = r.poll_state(0).unwrap();
+        assert!(t0.elapsed() < Duration::from_secs(5), "the program did not start");
+    }
+    let qd = [0.05, -0.04, 0.03, 0.0, 0.02, -0.01];
+    let (m, samples) = run_peer_with(&["samples", "30"], || {
+        if r.poll_state(0).unwrap().is_some() {
+            r.command_joint_velocity(0, &qd, 16_000_000).unwrap();
+        }
+    });
+    assert_eq!(int(&m, "connected"), 1);
+    assert_eq!(samples.len(), 30);
+    let mut pairs = 0;
+    for w in samples.windows(2) {
+        let (a, b) = (&w[0], &w[1]);
+        if a[1..7] == qd && b[1..7] == qd && b[0] > a[0] {
+            let dt = b[0] - a[0];
+            for j in 0..6 {
+                assert!(
+                    (b[7 + j] - a[7 + j] - qd[j] * dt).abs() < 1e-9,
+                    "joint {j}: {a:?} -> {b:?}"
+                );
+            }
+            pairs += 1;
+        }
+    }
+    assert!(pairs >= 20, "{pairs} pairs of moving samples: {samples:?}");
+    assert_eq!(emu.stats().programs_started, 1);
 }
