@@ -1189,7 +1189,9 @@ fn rtde_writer(shared: &Shared, session: &Mutex<RtdeSession>) {
                     if let Some(mut bytes) = pack(snap, r) {
                         if faults.corrupt_next {
                             faults.corrupt_next = false;
-                            bytes[2] = 0;
+                            if let Some(kind) = bytes.get_mut(2) {
+                                *kind = 0;
+                            }
                         }
                         queue.push_back((Instant::now() + faults.delay, bytes));
                     }
