@@ -16,6 +16,10 @@ use super::{CMD_KEEP_ALIVE, CMD_SPEEDJ, CMD_STOP, REG_ACCEL, REG_COMMAND, REG_CO
 use crate::transport::Transport;
 use crate::{DeviceError, ErrorKind, Nanos, Robot};
 
+/// How long (controller s) a keep-alive waits for the program to take the last command before
+/// it overwrites it anyway: half the watchdog's period.
+pub const KEEP_ALIVE_GRACE_S: f64 = 0.5 / super::WATCHDOG_HZ;
+
 /// The output recipe the driver asks for, in order.
 pub const OUTPUT_NAMES: [&str; 10] = [
     "timestamp",
@@ -283,6 +287,8 @@ pub struct UrRobot<T> {
     acceleration: f64,
     counter: i32,
     commanded_since_report: bool,
+    /// The controller timestamp of the latest report when the driver last wrote the registers.
+    write_ts: Option<f64>,
     /// (controller timestamp of the first report, host time it mapped to).
     clock: Option<(f64, Nanos)>,
     last_timestamp: Option<f64>,
@@ -310,6 +316,7 @@ impl<T: Transport> UrRobot<T> {
             acceleration: config.acceleration,
             counter: 0,
             commanded_since_report: false,
+            write_ts: None,
             clock: None,
             last_timestamp: None,
             last_status: None,
@@ -488,6 +495,7 @@ impl<T: Transport> UrRobot<T> {
 
     fn write_inputs(&mut self, cmd: i32, qd: &[f64; 6], hold_s: f64) -> Result<(), UrError> {
         self.counter = self.counter.wrapping_add(1);
+        self.write_ts = self.last_timestamp;
         let mut values = vec![Value::Int32(cmd), Value::Int32(self.counter)];
         values.extend(qd.iter().map(|v| Value::Double(*v)));
         values.push(Value::Double(hold_s));
@@ -602,7 +610,12 @@ impl<T: Transport> Robot for UrRobot<T> {
         } else {
             host0
         };
-        if !self.commanded_since_report {
+        // A keep-alive never overwrites a command the program has not taken yet (the registers
+        // hold one value, the last write wins), unless it has waited half the watchdog's
+        // period for it (a program that does not run takes nothing).
+        if !self.commanded_since_report
+            && (s.ack == self.counter || self.write_ts.is_none_or(|t| s.timestamp - t >= KEEP_ALIVE_GRACE_S))
+        {
             self.keep_alive()?;
         }
         self.commanded_since_report = false;

@@ -190,6 +190,8 @@ struct State {
     safety_mode: i32,
     bits: u32,
     runtime: u32,
+    /// `output_int_register_24`: the counter the program took.
+    ack: i32,
 }
 
 fn state(s: &State) -> Vec<u8> {
@@ -203,7 +205,7 @@ fn state(s: &State) -> Vec<u8> {
     p.extend_from_slice(&s.bits.to_be_bytes());
     p.extend_from_slice(&s.runtime.to_be_bytes());
     p.extend_from_slice(&3u32.to_be_bytes());
-    p.extend_from_slice(&0i32.to_be_bytes());
+    p.extend_from_slice(&s.ack.to_be_bytes());
     pkg(b'U', &p)
 }
 
@@ -226,6 +228,7 @@ fn transcript_handshake_state_speedj_keep_alive_and_modes() {
         safety_mode: 1,
         bits: 1,
         runtime: 2,
+        ack: 0,
     };
     let mut steps = handshake(5, 500.0);
     steps.push(Step::Reply(state(&run)));
@@ -251,6 +254,7 @@ fn transcript_handshake_state_speedj_keep_alive_and_modes() {
     steps.push(Step::Reply(state(&State {
         t: 10.006,
         runtime: 1,
+        ack: 3,
         ..run
     })));
     steps.push(Step::Expect(command(0, 4, [0.0; 6], 0.0, 2.5)));
@@ -323,6 +327,7 @@ fn transcript_refusals_and_malformed_replies_are_typed() {
         safety_mode: 1,
         bits: 0,
         runtime: 2,
+        ack: 0,
     });
     s.truncate(40);
     steps.push(Step::Reply(s));
@@ -430,7 +435,7 @@ proptest! {
         at in 0usize..2000, byte in any::<u8>(), cut in 0usize..2000,
     ) {
         let mut frame = output_reply();
-        frame.extend(state(&State { t: 1.0, q: [0.5; 6], robot_mode: 7, safety_mode: 1, bits: 0, runtime: 2 }));
+        frame.extend(state(&State { t: 1.0, q: [0.5; 6], robot_mode: 7, safety_mode: 1, bits: 0, runtime: 2, ack: 0 }));
         frame.extend(pkg(b'M', b"\x02hi\x03src\x03"));
         let i = at % frame.len();
         frame[i] = byte;
@@ -471,4 +476,52 @@ proptest! {
         let data = format!("Connected: Universal Robots Dashboard Server\nRobotmode: {mode}{sep}Safetymode: {mode}{sep}");
         fuzz_dashboard_body(data.as_bytes());
     }
+}
+
+#[test]
+fn a_keep_alive_never_overwrites_a_command_the_program_has_not_taken() {
+    let run = State {
+        t: 1.0,
+        q: [0.0; 6],
+        robot_mode: 7,
+        safety_mode: 1,
+        bits: 1,
+        runtime: 2,
+        ack: 0,
+    };
+    let qd = [0.2, 0.0, 0.0, 0.0, 0.0, 0.0];
+    let mut steps = handshake(5, 500.0);
+    steps.push(Step::Reply(state(&run)));
+    steps.push(Step::Expect(command(0, 1, [0.0; 6], 0.0, 2.5)));
+    steps.push(Step::Expect(command(1, 2, qd, 1.0, 2.5)));
+    // Two packages from before the program took counter 2: nothing is written (a keep-alive
+    // would replace the speedj in the registers before the program read it).
+    steps.push(Step::Reply(state(&State {
+        t: 1.002,
+        ack: 1,
+        ..run
+    })));
+    steps.push(Step::Reply(state(&State {
+        t: 1.004,
+        ack: 1,
+        ..run
+    })));
+    // Taken: keep-alives again.
+    steps.push(Step::Reply(state(&State {
+        t: 1.006,
+        ack: 2,
+        ..run
+    })));
+    steps.push(Step::Expect(command(0, 3, [0.0; 6], 0.0, 2.5)));
+    // Never taken (no program running), but 50 ms on: the keep-alive goes out anyway.
+    steps.push(Step::Reply(state(&State { t: 1.008, ..run })));
+    steps.push(Step::Reply(state(&State { t: 1.06, ..run })));
+    steps.push(Step::Expect(command(0, 4, [0.0; 6], 0.0, 2.5)));
+    let mut r = UrRobot::new(Transcript::new(steps), UrConfig::default()).unwrap();
+    r.poll_state(0).unwrap().unwrap();
+    r.command_joint_velocity(0, &qd, 1_000_000_000).unwrap();
+    for _ in 0..5 {
+        r.poll_state(0).unwrap().unwrap();
+    }
+    assert!(r.transport_mut().is_done(), "{:?}", r.transport_mut().remaining());
 }

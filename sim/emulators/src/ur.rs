@@ -788,9 +788,14 @@ impl UrEmulator {
 
     /// Fault: closes every open connection (RTDE, Dashboard, script) now; new ones are accepted.
     pub fn drop_connections(&self) {
-        for s in lock(&self.shared.conns).values() {
+        let conns = lock(&self.shared.conns);
+        for s in conns.values() {
             let _ = s.shutdown(Shutdown::Both);
         }
+        // The dropped connections' input registers are free for the next client at once.
+        lock(&self.shared.state)
+            .input_owner
+            .retain(|_, owner| !conns.contains_key(owner));
     }
 
     /// Fault: every RTDE data package from now on is sent `delay` after its tick (zero: on time).
@@ -956,13 +961,12 @@ fn rtde_conn(shared: &Arc<Shared>, stream: TcpStream) {
     };
     rtde_reader(shared, &session, reader);
     lock(&session).closed = true;
+    // The inputs are free as soon as the connection is gone (a client may reconnect at once).
+    lock(&shared.state).input_owner.retain(|_, owner| *owner != id);
     shared.ticked.notify_all();
     if let Ok(w) = w {
         let _ = w.join();
     }
-    let mut st = lock(&shared.state);
-    st.input_owner.retain(|_, owner| *owner != id);
-    drop(st);
     shared.unregister_conn(id);
 }
 
