@@ -315,3 +315,38 @@ fn malformed_client_bytes_are_refused_and_the_emulator_keeps_serving() {
     r.command_joint_velocity(0, &[0.1; 6], 20_000_000).unwrap();
     poll_until(&mut r, "motion", |s| s.qd == [0.1; 6]);
 }
+
+#[test]
+fn the_dashboard_powers_off_and_on_and_a_program_needs_a_running_robot() {
+    let emu = emulator(RobotModel::Ur10e);
+    let mut r = driver(&emu);
+    let mut dash = Dashboard::new(connect(emu.dashboard_addr(), TIMEOUT).unwrap()).unwrap();
+    dash.power_off().unwrap();
+    assert_eq!(dash.robot_mode().unwrap(), 3, "POWER_OFF");
+    let s = poll_until(&mut r, "power off", |s| s.robot_mode == 3);
+    assert_eq!(s.mode(), RobotMode::NotReady);
+    assert_eq!(s.robot_status_bits & 1, 0, "not powered");
+    // A program uploaded to a powered-off robot does not run.
+    upload_script(&mut connect(emu.secondary_addr(), TIMEOUT).unwrap()).unwrap();
+    let t0 = Instant::now();
+    while emu.stats().programs_refused == 0 {
+        assert!(t0.elapsed() < Duration::from_secs(5), "the upload was not refused");
+        let _ = r.poll_state(0).unwrap();
+    }
+    assert_eq!(emu.state().runtime_state, 1);
+    dash.power_on().unwrap();
+    assert_eq!(dash.robot_mode().unwrap(), 5, "IDLE");
+    dash.brake_release().unwrap();
+    assert_eq!(dash.robot_mode().unwrap(), 7, "RUNNING");
+    // The loaded program plays from the Dashboard now.
+    assert_eq!(
+        dash.request("get loaded program").unwrap(),
+        "Loaded program: foramen_speedj"
+    );
+    dash.play().unwrap();
+    assert_eq!(dash.request("programState").unwrap(), "PLAYING foramen_speedj");
+    poll_until(&mut r, "the program to play", |s| {
+        s.mode() == RobotMode::Normal && s.robot_status_bits == 3
+    });
+    assert!(dash.request("fly").unwrap().starts_with("could not understand"));
+}
