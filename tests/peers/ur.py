@@ -38,7 +38,15 @@ line("timestamp_later", repr(r.getTimestamp()))
 if len(sys.argv) == 3 and sys.argv[1] == "samples":
     for _ in range(int(sys.argv[2])):
         time.sleep(0.01)
-        line("sample", repr(r.getTimestamp()), *map(repr, r.getActualQd()), *map(repr, r.getActualQ()))
+        # The receive thread may take a new package between two getters: read until the
+        # timestamp is the same before and after, so that all three come from one package.
+        while True:
+            t = r.getTimestamp()
+            qd = r.getActualQd()
+            q = r.getActualQ()
+            if r.getTimestamp() == t:
+                break
+        line("sample", repr(t), *map(repr, qd), *map(repr, q))
 r.disconnect()
 
 d = dashboard_client.DashboardClient("127.0.0.1")

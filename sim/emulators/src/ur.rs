@@ -408,6 +408,8 @@ impl Snapshot {
 enum Program {
     /// `foramen_speedj` (the driver's [`foramen_drivers::ur::SCRIPT`]).
     Foramen,
+    /// A single-line `speedj(…)` or `stopj(…)` sent as a program (sawUniversalRobot's way).
+    Line,
 }
 
 /// The state of the `foramen_speedj` loop.
@@ -472,6 +474,33 @@ impl State {
         true
     }
 
+    /// Runs a single-line command as a program (it replaces the running one).
+    fn start_line(&mut self, line: ScriptLine, period_ns: u64) {
+        self.program = Some(Program::Line);
+        self.watchdog = None;
+        if !self.can_run() {
+            self.runtime = Runtime::Stopped;
+            self.stats.programs_refused += 1;
+            return;
+        }
+        self.runtime = Runtime::Playing;
+        let dt = period_ns as f64 * 1e-9;
+        self.speedj = match line {
+            ScriptLine::Speedj { qd, a, t } => SpeedjLoop {
+                last: self.speedj.last,
+                qd,
+                hold_ticks: hold_ticks(t, dt).max(1),
+                acc: a,
+            },
+            ScriptLine::Stopj { a } => SpeedjLoop {
+                last: self.speedj.last,
+                acc: a,
+                ..SpeedjLoop::default()
+            },
+        };
+        self.stats.programs_started += 1;
+    }
+
     fn stop_program(&mut self) {
         self.runtime = Runtime::Stopped;
         self.watchdog = None;
@@ -497,6 +526,15 @@ impl State {
             }
         }
         let mut qd = [0.0; 6];
+        if self.runtime == Runtime::Playing && self.program == Some(Program::Line) {
+            // `speedj(qd, a, t)` returns after t, and the one-line program ends: zero velocity.
+            if self.speedj.hold_ticks > 0 {
+                qd = self.speedj.qd;
+                self.speedj.hold_ticks -= 1;
+            } else {
+                self.stop_program();
+            }
+        }
         if self.runtime == Runtime::Playing && self.program == Some(Program::Foramen) {
             let cnt = self.regs.int_in[REG_COUNTER];
             if cnt != self.speedj.last {
@@ -1305,6 +1343,7 @@ impl DashboardCommand {
 fn program_name(p: Option<&Program>) -> &'static str {
     match p {
         Some(Program::Foramen) => "foramen_speedj",
+        Some(Program::Line) => "<single line>",
         None => "<unnamed>",
     }
 }
@@ -1339,8 +1378,8 @@ fn dashboard_reply(shared: &Shared, cmd: &DashboardCommand) -> String {
                 }
                 "Starting program".into()
             }
-            (Some(p), Runtime::Stopped) if st.can_run() => {
-                st.start_program(p);
+            (Some(Program::Foramen), Runtime::Stopped) if st.can_run() => {
+                st.start_program(Program::Foramen);
                 "Starting program".into()
             }
             _ => failed("play"),
@@ -1444,14 +1483,68 @@ fn serve_dashboard(shared: &Shared, stream: &mut TcpStream) -> io::Result<()> {
 // ---------------------------------------------------------------------------------------------
 // Script ports
 
+/// A single-line URScript command the script ports run as a one-line program.
+#[derive(Copy, Clone, Debug, PartialEq)]
+pub enum ScriptLine {
+    /// `speedj([qd0, …, qd5], a, t)`: joint speeds (rad/s) for `t` s (one cycle if 0).
+    Speedj {
+        /// Joint speeds (rad/s).
+        qd: [f64; 6],
+        /// Acceleration (rad/s², not modelled).
+        a: f64,
+        /// Time before it returns (s).
+        t: f64,
+    },
+    /// `stopj(a)`: stop.
+    Stopj {
+        /// Deceleration (rad/s², not modelled).
+        a: f64,
+    },
+}
+
+/// Parses a top-level `speedj([..6 numbers..], a[, t])` or `stopj(a)` line (finite numbers
+/// only), `None` for anything else.
+#[must_use]
+pub fn parse_script_line(line: &str) -> Option<ScriptLine> {
+    let l: String = line.chars().filter(|c| !c.is_whitespace()).collect();
+    let nums = |s: &str| -> Option<Vec<f64>> {
+        s.split(',')
+            .map(|x| x.parse::<f64>().ok().filter(|v| v.is_finite()))
+            .collect()
+    };
+    if let Some(args) = l.strip_prefix("speedj([").and_then(|r| r.strip_suffix(')')) {
+        let (v, rest) = args.split_once(']')?;
+        let qd: [f64; 6] = nums(v)?.try_into().ok()?;
+        let rest = nums(rest.strip_prefix(',')?)?;
+        let (a, t) = match rest.as_slice() {
+            [a] => (*a, 0.0),
+            [a, t] => (*a, *t),
+            _ => return None,
+        };
+        return Some(ScriptLine::Speedj { qd, a, t });
+    }
+    let a = l.strip_prefix("stopj(")?.strip_suffix(')')?;
+    match nums(a)?.as_slice() {
+        [a] => Some(ScriptLine::Stopj { a: *a }),
+        _ => None,
+    }
+}
+
 /// What a script buffer holds so far.
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq)]
 pub enum ScriptScan {
     /// No complete program yet; the first `discard` bytes (whole lines before any `def`) can be
     /// dropped.
     Incomplete {
         /// Bytes that belong to no program.
         discard: usize,
+    },
+    /// A complete top-level single-line command (before any `def`).
+    Line {
+        /// The command.
+        command: ScriptLine,
+        /// Bytes up to and including its line.
+        consumed: usize,
     },
     /// A complete top-level program: `def name():` … a top-level `end` line.
     Program {
@@ -1483,6 +1576,9 @@ pub fn scan_script(text: &str) -> ScriptScan {
                     let name = rest.split('(').next().unwrap_or("").trim().to_string();
                     def = Some((start, name));
                 } else if complete {
+                    if let Some(command) = parse_script_line(body) {
+                        return ScriptScan::Line { command, consumed: at };
+                    }
                     discard = at;
                 }
             }
@@ -1537,6 +1633,10 @@ fn serve_script(shared: &Shared, stream: &mut TcpStream) -> io::Result<()> {
                     drop(st);
                     buf.drain(..consumed);
                 }
+                ScriptScan::Line { command, consumed } => {
+                    lock(&shared.state).start_line(command, shared.period_ns);
+                    buf.drain(..consumed);
+                }
                 ScriptScan::Incomplete { discard } => {
                     buf.drain(..discard);
                     break;
@@ -1575,8 +1675,22 @@ mod tests {
         assert!(matches!(scan_script(other), ScriptScan::Program { foramen: false, .. }));
         assert_eq!(
             scan_script("foramen_speedj()\nspeedj([0,0,0,0,0,0], 1.0, 0.1)\n"),
-            ScriptScan::Incomplete { discard: 49 }
+            ScriptScan::Line {
+                command: ScriptLine::Speedj {
+                    qd: [0.0; 6],
+                    a: 1.0,
+                    t: 0.1
+                },
+                consumed: 49
+            }
         );
+        assert_eq!(
+            scan_script("foramen_speedj()\ntextmsg(1)\n"),
+            ScriptScan::Incomplete { discard: 28 }
+        );
+        assert_eq!(parse_script_line(" stopj( 2 ) "), Some(ScriptLine::Stopj { a: 2.0 }));
+        assert_eq!(parse_script_line("speedj([0,0,0,0,0], 1.0, 0.1)"), None, "five speeds");
+        assert_eq!(parse_script_line("speedj([nan,0,0,0,0,0], 1.0, 0.1)"), None);
     }
 
     #[test]
@@ -1622,6 +1736,9 @@ mod tests {
         fn fuzz_script_and_dashboard_parsers_never_panic(data in proptest::collection::vec(any::<u8>(), 0..400)) {
             let text = String::from_utf8_lossy(&data);
             let _ = scan_script(&text);
+            for line in text.split('\n') {
+                let _ = parse_script_line(line);
+            }
             for line in text.split('\n') {
                 let _ = DashboardCommand::parse(line);
             }

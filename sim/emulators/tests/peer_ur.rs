@@ -195,7 +195,9 @@ fn ur_rtde_sees_the_joints_our_driver_moves_as_integrated() {
     let qd = [0.05, -0.04, 0.03, 0.0, 0.02, -0.01];
     let (m, samples) = run_peer_with(&["samples", "30"], || {
         if r.poll_state(0).unwrap().is_some() {
-            r.command_joint_velocity(0, &qd, 16_000_000).unwrap();
+            // A 200 ms hold: a host stalled by a loaded machine between two 10 ms samples does not
+            // let it run out (the check below assumes qd held throughout).
+            r.command_joint_velocity(0, &qd, 200_000_000).unwrap();
         }
     });
     assert_eq!(int(&m, "connected"), 1);

@@ -350,3 +350,24 @@ fn the_dashboard_powers_off_and_on_and_a_program_needs_a_running_robot() {
     });
     assert!(dash.request("fly").unwrap().starts_with("could not understand"));
 }
+
+#[test]
+fn a_single_line_speedj_on_the_realtime_port_moves_for_its_time_then_stops() {
+    use std::io::Write;
+    let emu = emulator(RobotModel::Ur10e);
+    let mut r = driver(&emu);
+    let before = poll_until(&mut r, "a package", |_| true);
+    // sawUniversalRobot's way: one `speedj(qd, a, t)` line per cycle to 30003; here one line.
+    let mut rt = connect(emu.realtime_addr(), TIMEOUT).unwrap();
+    rt.write_all(b"speedj([0.1, 0, 0, 0, 0, -0.1], 1.4, 0.1)\n").unwrap();
+    poll_until(&mut r, "motion", |s| s.qd == [0.1, 0.0, 0.0, 0.0, 0.0, -0.1]);
+    let stopped = poll_until(&mut r, "the line to return", |s| s.qd == [0.0; 6]);
+    // 0.1 s at 2 ms: 50 cycles of 0.1 rad/s.
+    assert!(
+        (stopped.q[0] - before.q[0] - 0.1 * 0.1).abs() < 1e-12,
+        "{}",
+        stopped.q[0] - before.q[0]
+    );
+    assert!((stopped.q[5] - before.q[5] + 0.1 * 0.1).abs() < 1e-12);
+    assert_eq!(stopped.runtime_state, 1, "the one-line program ended");
+}
