@@ -410,7 +410,21 @@ enum Program {
     Foramen,
     /// A single-line `speedj(…)` or `stopj(…)` sent as a program (sawUniversalRobot's way).
     Line,
+    /// ur_rtde's `rtde_control` script (its register protocol, realtime `speedJ` and a few
+    /// commands only: see [`UR_RTDE_COMMANDS`]).
+    UrRtde,
 }
+
+/// The ur_rtde `rtde_control` commands (`input_int_register_0`) the emulator carries out:
+/// 9 SPEEDJ (realtime: `input_double_register_0..5` held until the next command), 15
+/// SPEED_STOP, 255 STOP_SCRIPT; others are never answered (the client times out).
+pub const UR_RTDE_COMMANDS: [i32; 3] = [UR_RTDE_SPEEDJ, UR_RTDE_SPEED_STOP, UR_RTDE_STOP_SCRIPT];
+const UR_RTDE_SPEEDJ: i32 = 9;
+const UR_RTDE_SPEED_STOP: i32 = 15;
+const UR_RTDE_STOP_SCRIPT: i32 = 255;
+/// `output_int_register_0` of the ur_rtde script: ready for a command, done with one.
+const UR_RTDE_READY: i32 = 1;
+const UR_RTDE_DONE: i32 = 2;
 
 /// The state of the `foramen_speedj` loop.
 #[derive(Copy, Clone, Debug, Default, PartialEq)]
@@ -452,6 +466,7 @@ impl State {
 
     /// Starts (or restarts) a program from its beginning.
     fn start_program(&mut self, p: Program) -> bool {
+        let ur_rtde = p == Program::UrRtde;
         self.program = Some(p);
         if !self.can_run() {
             self.runtime = Runtime::Stopped;
@@ -459,6 +474,13 @@ impl State {
             return false;
         }
         self.runtime = Runtime::Playing;
+        if ur_rtde {
+            self.speedj = SpeedjLoop::default();
+            self.watchdog = None;
+            self.regs.int_out[0] = UR_RTDE_READY;
+            self.stats.programs_started += 1;
+            return true;
+        }
         self.speedj = SpeedjLoop {
             last: self.regs.int_in[REG_COUNTER],
             acc: 2.0,
@@ -534,6 +556,31 @@ impl State {
             } else {
                 self.stop_program();
             }
+        }
+        if self.runtime == Runtime::Playing && self.program == Some(Program::UrRtde) {
+            match self.regs.int_in[0] {
+                UR_RTDE_SPEEDJ => {
+                    let mut v = [0.0; 6];
+                    v.copy_from_slice(&self.regs.dbl_in[0..6]);
+                    if v.iter().all(|x| x.is_finite()) {
+                        self.speedj.qd = v;
+                        self.speedj.hold_ticks = 1;
+                    }
+                    self.regs.int_out[0] = UR_RTDE_READY;
+                }
+                UR_RTDE_SPEED_STOP => {
+                    self.speedj.qd = [0.0; 6];
+                    self.regs.int_out[0] = UR_RTDE_DONE;
+                }
+                UR_RTDE_STOP_SCRIPT => {
+                    self.regs.int_out[0] = UR_RTDE_DONE;
+                    self.stop_program();
+                }
+                0 if self.regs.int_out[0] == UR_RTDE_DONE => self.regs.int_out[0] = UR_RTDE_READY,
+                _ => {}
+            }
+            // The script's speed thread runs speedj with the latest target until a stop.
+            qd = self.speedj.qd;
         }
         if self.runtime == Runtime::Playing && self.program == Some(Program::Foramen) {
             let cnt = self.regs.int_in[REG_COUNTER];
@@ -1344,6 +1391,7 @@ fn program_name(p: Option<&Program>) -> &'static str {
     match p {
         Some(Program::Foramen) => "foramen_speedj",
         Some(Program::Line) => "<single line>",
+        Some(Program::UrRtde) => "rtde_control",
         None => "<unnamed>",
     }
 }
@@ -1623,10 +1671,16 @@ fn serve_script(shared: &Shared, stream: &mut TcpStream) -> io::Result<()> {
         }
         loop {
             match scan_script(&buf) {
-                ScriptScan::Program { foramen, consumed, .. } => {
+                ScriptScan::Program {
+                    foramen,
+                    consumed,
+                    name,
+                } => {
                     let mut st = lock(&shared.state);
                     if foramen {
                         st.start_program(Program::Foramen);
+                    } else if name == "rtde_control" {
+                        st.start_program(Program::UrRtde);
                     } else {
                         st.stats.programs_unsupported += 1;
                     }

@@ -58,8 +58,13 @@ fn emulator() -> UrEmulator {
 /// Runs tests/peers/ur.py with `args` (at most 30 s; `during` is called in a loop while it
 /// runs) and returns its `key value...` lines (a repeated key keeps its last line; `sample`
 /// lines are returned apart).
-fn run_peer_with(args: &[&str], mut during: impl FnMut()) -> (BTreeMap<String, Vec<String>>, Vec<Vec<f64>>) {
-    let script = root().join("tests/peers/ur.py");
+fn run_peer_with(args: &[&str], during: impl FnMut()) -> (BTreeMap<String, Vec<String>>, Vec<Vec<f64>>) {
+    run_script("ur.py", args, during)
+}
+
+/// Runs tests/peers/`name` (see [`run_peer_with`]).
+fn run_script(name: &str, args: &[&str], mut during: impl FnMut()) -> (BTreeMap<String, Vec<String>>, Vec<Vec<f64>>) {
+    let script = root().join("tests/peers").join(name);
     let mut child = Command::new(python())
         .arg(&script)
         .args(args)
@@ -217,5 +222,32 @@ fn ur_rtde_sees_the_joints_our_driver_moves_as_integrated() {
         }
     }
     assert!(pairs >= 20, "{pairs} pairs of moving samples: {samples:?}");
+    assert_eq!(emu.stats().programs_started, 1);
+}
+
+#[test]
+fn ur_rtde_control_interface_uploads_its_script_and_streams_speedj() {
+    let _ports = PORTS.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    let emu = emulator();
+    let (m, _) = run_script("ur_control.py", &[], || std::thread::sleep(Duration::from_millis(20)));
+    eprintln!("the peer read: {m:?}");
+    assert_eq!(int(&m, "control_connected"), 1);
+    assert_eq!(
+        int(&m, "program_running"),
+        1,
+        "the emulator runs ur_rtde's rtde_control script"
+    );
+    assert_eq!(floats(&m, "moving_qd"), [0.1, 0.0, 0.0, 0.0, 0.0, -0.05]);
+    assert_eq!(floats(&m, "stopped_qd"), [0.0; 6], "speedStop");
+    let (q0, q1) = (floats(&m, "q0"), floats(&m, "q1"));
+    // 100 cycles of 2 ms at 0.1 rad/s, give or take the cycles before the first and the stop.
+    let moved = q1[0] - q0[0];
+    assert!((0.018..0.03).contains(&moved), "{moved} rad");
+    assert!(
+        (q1[5] - q0[5] + moved / 2.0).abs() < 1e-9,
+        "joint 6 at half the speed, the other way"
+    );
+    assert_eq!(q1, emu.state().q, "the emulator stopped where the peer saw it");
+    assert_eq!(int(&m, "runtime_state"), 1, "stopScript stops the program");
     assert_eq!(emu.stats().programs_started, 1);
 }
