@@ -32,6 +32,7 @@ pub mod ndi;
 pub mod robot;
 pub mod tracker;
 pub mod transport;
+pub mod ur;
 
 pub use carm::{Carm, ImageRequest, XrayImage};
 pub use error::{DeviceError, ErrorKind, SimError};

@@ -15,3 +15,4 @@
 pub mod ndi;
 pub mod slicer;
 pub mod carm;
+pub mod ur;
