@@ -12,7 +12,7 @@
 //! hard-code theirs (`ur-rtde`: 30004, 29999, 30003); tests that use those run serially.
 #![forbid(unsafe_code)]
 
+pub mod carm;
 pub mod ndi;
 pub mod slicer;
-pub mod carm;
 pub mod ur;
