@@ -6,7 +6,6 @@
 //! 0x0122); this test checks what the SCP received: the pixels, the detector geometry, the
 //! source–patient distance and the positioner angles, and the CT refusal.
 
-use std::path::PathBuf;
 use std::process::Command;
 use std::sync::mpsc::channel;
 use std::time::Duration;
@@ -14,23 +13,7 @@ use std::time::Duration;
 use foramen_drivers::dicom::scp::{ScpConfig, ScpEvent, StorageScp};
 use foramen_drivers::dicom::{DicomError, XA_IMAGE_STORAGE};
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-/// The peers' interpreter: `$FORAMEN_PEERS_PYTHON` or `.venv-peers/bin/python`; a missing one
-/// fails the test (never a skip).
-fn python() -> PathBuf {
-    let p = std::env::var_os("FORAMEN_PEERS_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| root().join(".venv-peers/bin/python"));
-    assert!(
-        p.exists(),
-        "the real-peer Python venv is missing ({}): run scripts/setup-peers.sh",
-        p.display()
-    );
-    p
-}
+mod common;
 
 #[test]
 fn pynetdicom_echoes_and_stores_an_xa_image_that_our_scp_reads_whole() {
@@ -44,8 +27,8 @@ fn pynetdicom_echoes_and_stores_an_xa_image_that_our_scp_reads_whole() {
         tx,
     )
     .expect("bind");
-    let out = Command::new(python())
-        .arg(root().join("tests/peers/dicom.py"))
+    let out = Command::new(common::python())
+        .arg(common::repo_root().join("tests/peers/dicom.py"))
         .arg(scp.local_addr().port().to_string())
         .output()
         .expect("run the peer");

@@ -9,7 +9,6 @@
 //! ephemeral port and needs no lock.
 
 use std::io::Read;
-use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -24,23 +23,7 @@ use foramen_geometry::{Carm, Ct, Line, NeedleTip, Point, Pose};
 use foramen_imaging::camera::CarmGeometry;
 use foramen_imaging::image::Image;
 
-fn repo_root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-/// The peers' interpreter: `$FORAMEN_PEERS_PYTHON`, else `.venv-peers/bin/python`. A missing
-/// venv fails the test (it is never skipped).
-fn peers_python() -> PathBuf {
-    let python = std::env::var_os("FORAMEN_PEERS_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| repo_root().join(".venv-peers/bin/python"));
-    assert!(
-        python.exists(),
-        "{} is missing: run scripts/setup-peers.sh to install the real protocol peers (pyigtl 0.3.4 …)",
-        python.display()
-    );
-    python
-}
+mod common;
 
 /// Kills the peer if the test fails before it exits.
 struct Peer(Child);
@@ -80,12 +63,12 @@ fn hex(bytes: &[u8]) -> String {
 
 #[test]
 fn pyigtl_receives_pose_plan_and_xray_and_sends_a_transform_and_a_string_back() {
-    let python = peers_python();
+    let python = common::python();
     let server = SlicerServer::bind("127.0.0.1:0").unwrap();
     let port = server.local_addr().unwrap().port();
     let mut peer = Peer(
         Command::new(&python)
-            .arg(repo_root().join("tests/peers/igtl.py"))
+            .arg(common::repo_root().join("tests/peers/igtl.py"))
             .arg(port.to_string())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())

@@ -10,29 +10,12 @@
 //! scikit-surgerynditracker runs one), so no shim is installed.
 
 use std::io::Read;
-use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use foramen_emulators::ndi::{NdiEmulator, NdiEmulatorConfig, NdiFaults};
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-/// The peers' interpreter: `$FORAMEN_PEERS_PYTHON` or `.venv-peers/bin/python`; a missing one
-/// fails the test (never a skip).
-fn python() -> PathBuf {
-    let p = std::env::var_os("FORAMEN_PEERS_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| root().join(".venv-peers/bin/python"));
-    assert!(
-        p.exists(),
-        "the real-peer Python venv is missing ({}): run scripts/setup-peers.sh",
-        p.display()
-    );
-    p
-}
+mod common;
 
 struct Line {
     handle: u8,
@@ -63,8 +46,8 @@ fn parse_frame(rest: &str) -> Line {
 /// Runs `ndi.py <mode> <where>` against `emu` with the patient tool (handle 2) hidden, and
 /// checks what ndicapi decoded against the emulator's model; returns the script's output.
 fn run_and_check(emu: &NdiEmulator, mode: &str, place: &str) -> String {
-    let py = python();
-    let script = root().join("tests/peers/ndi.py");
+    let py = common::python();
+    let script = common::repo_root().join("tests/peers/ndi.py");
     emu.set_faults(NdiFaults {
         missing: vec![2],
         ..NdiFaults::default()

@@ -9,7 +9,6 @@
 //! time). They are the only tests that bind fixed ports.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
@@ -18,22 +17,10 @@ use foramen_controller::kinematics::RobotModel;
 use foramen_emulators::ur::{UrEmulator, UrEmulatorConfig, UrEmulatorState};
 use foramen_sim::{Scenario, ScenarioConfig};
 
+mod common;
+
 /// The fixed ports 30004, 29999, 30002 and 30003 are one resource: one test holds them at a time.
 static PORTS: Mutex<()> = Mutex::new(());
-
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-fn python() -> PathBuf {
-    let p = root().join(".venv-peers/bin/python");
-    assert!(
-        p.exists(),
-        "the peers' Python venv is missing ({}): run scripts/setup-peers.sh",
-        p.display()
-    );
-    p
-}
 
 fn emulator() -> UrEmulator {
     // The previous test's sockets may linger a moment after it dropped its emulator.
@@ -64,8 +51,8 @@ fn run_peer_with(args: &[&str], during: impl FnMut()) -> (BTreeMap<String, Vec<S
 
 /// Runs tests/peers/`name` (see [`run_peer_with`]).
 fn run_script(name: &str, args: &[&str], mut during: impl FnMut()) -> (BTreeMap<String, Vec<String>>, Vec<Vec<f64>>) {
-    let script = root().join("tests/peers").join(name);
-    let mut child = Command::new(python())
+    let script = common::repo_root().join("tests/peers").join(name);
+    let mut child = Command::new(common::python())
         .arg(&script)
         .args(args)
         .stdout(Stdio::piped())
