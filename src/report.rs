@@ -952,11 +952,25 @@ pub struct RunsSummary {
     /// Every completed insertion's error budget: lengths of registration, calibration and
     /// control (mm).
     pub budget_mm: Vec<[f64; 3]>,
+    /// Registrations the controller rejected (H1 holds), over all procedures.
+    pub rejected: usize,
+    /// Procedures with at least one rejected registration.
+    pub rejected_procedures: usize,
 }
 
 impl RunsSummary {
-    /// Adds a procedure's error budgets ([`foramen_sim::ErrorBudget`]).
+    /// Adds a procedure's error budgets ([`foramen_sim::ErrorBudget`]) and its rejected
+    /// registrations.
     pub fn add_budgets(&mut self, outcome: &RunOutcome) {
+        let rejected = outcome
+            .guard_events
+            .iter()
+            .filter(|g| {
+                g.1 == foramen_controller::Hazard::H1Registration && g.2 == foramen_controller::output::Decision::Hold
+            })
+            .count();
+        self.rejected += rejected;
+        self.rejected_procedures += usize::from(rejected > 0);
         self.budget_mm.extend(outcome.targets.iter().map(|t| {
             [
                 norm(t.budget.registration),
@@ -1084,6 +1098,11 @@ impl RunsSummary {
                 mx[2]
             );
         }
+        let _ = writeln!(
+            s,
+            "\nregistrations rejected by the controller's check (H1): {} in {} of {} procedures (the scripted operator re-acquires after a rejection, up to its limit)",
+            self.rejected, self.rejected_procedures, self.procedures
+        );
         s.push_str("\n(paper, cadaver, clinician: 7.6 ± 2.8 mm and 9.9 ± 4.7°)\n");
         s
     }

@@ -217,6 +217,13 @@ pub struct GuardThresholds {
     pub model_speed_margin: f64,
     /// H4: length of the final zone before the target (mm).
     pub final_zone_mm: f64,
+    /// H4 and the retraction: the tissue speed applies from this far before the registered
+    /// skin entry (mm). The registered line's entry differs from the true one by the
+    /// registration's error along the line: with a 1 mm margin the simulated procedure's
+    /// retractions sped up to 12 mm/s with the true tip still 0.0–0.2 mm under the skin (seed
+    /// 1, the believed depth −1.4 to −1.6 mm; docs/simulation.md).
+    #[serde(default = "default_skin_margin_mm")]
+    pub skin_margin_mm: f64,
     /// H4: tip speed limit in free space (mm/s).
     pub free_speed_mm_s: f64,
     /// H5: oldest tracker sample the control loop may use (ns).
@@ -245,6 +252,13 @@ pub struct GuardThresholds {
     pub manipulability_min: f64,
 }
 
+/// [`GuardThresholds::skin_margin_mm`]'s default (mm; also for configurations written before
+/// it existed).
+#[must_use]
+pub const fn default_skin_margin_mm() -> f64 {
+    5.0
+}
+
 impl Default for GuardThresholds {
     fn default() -> Self {
         Self {
@@ -256,6 +270,7 @@ impl Default for GuardThresholds {
             final_speed_mm_s: 1.0,
             model_speed_margin: 0.9,
             final_zone_mm: 5.0,
+            skin_margin_mm: default_skin_margin_mm(),
             free_speed_mm_s: 50.0,
             tracker_max_age_ns: 50 * MS,
             robot_max_missed_cycles: 2,

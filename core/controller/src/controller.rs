@@ -855,7 +855,7 @@ impl Controller {
         let m = &c.motion;
         let a = &c.acquisition;
         let pos = |x: f64| x.is_finite() && x > 0.0;
-        let checks: [(bool, u8); 16] = [
+        let checks: [(bool, u8); 17] = [
             (self.chain.is_some(), 1),
             (
                 usize::from(a.views) >= 1 && usize::from(a.views) <= crate::config::MAX_VIEWS,
@@ -902,6 +902,7 @@ impl Controller {
                 m.retract_speed_mm_s <= g.tissue_speed_mm_s && pos(m.target_tolerance_mm),
                 16,
             ),
+            (g.skin_margin_mm >= 0.0 && g.skin_margin_mm < m.standoff_mm, 17),
         ];
         for (ok, code) in checks {
             if !ok {
@@ -1841,7 +1842,7 @@ impl Controller {
         let g = &self.config.guards;
         if depth >= len - g.final_zone_mm {
             g.final_speed_mm_s
-        } else if depth > -1.0 {
+        } else if depth > -g.skin_margin_mm {
             g.tissue_speed_mm_s
         } else {
             g.free_speed_mm_s
@@ -1997,7 +1998,7 @@ impl Controller {
         let standoff = m.standoff_mm;
         let len = line.length();
         let est_depth = line.depth_of(&est.position);
-        let speed = if depth > 0.0 {
+        let speed = if depth > -self.config.guards.skin_margin_mm {
             m.retract_speed_mm_s
         } else {
             m.free_speed_mm_s.min(m.retract_speed_mm_s * 5.0)

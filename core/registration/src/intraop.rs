@@ -162,6 +162,19 @@ pub struct IntraopSettings {
     /// start from their estimates). `None`: the views are the device's alone.
     #[serde(default)]
     pub view_refine: Option<Schedule>,
+    /// The rigid spine registered in every view's spine image at once (the views as the
+    /// device recovered them) instead of in the reference view alone: one view fixes the
+    /// spine's depth along its rays poorly, and vertebra-by-vertebra, started there, cannot
+    /// always recover it (docs/simulation.md: on seed 4 of the simulated procedure the rigid
+    /// spine from the AP view alone was 13–14 mm off relative to the device, from all three
+    /// views 0.7–1.3 mm).
+    #[serde(default)]
+    pub rigid_spine_all_views: bool,
+    /// Without a view refinement: vertebra-by-vertebra a second time, from the first pass's
+    /// poses with the schedule's σ halved (each vertebra then starts among well-placed
+    /// neighbours and its final run stops on its tolerance).
+    #[serde(default)]
+    pub vertebra_again: bool,
 }
 
 impl IntraopSettings {
@@ -189,6 +202,8 @@ impl IntraopSettings {
             subtract_spine: false,
             device_per_config: None,
             view_refine: None,
+            rigid_spine_all_views: false,
+            vertebra_again: false,
         }
     }
 
@@ -718,7 +733,11 @@ pub fn register(
         let t = Instant::now();
         let rigid_from = |start: Pose<Carm, Ct>| {
             workflows::rigid_spine(
-                &by_view[..1],
+                if settings.rigid_spine_all_views {
+                    &by_view[..]
+                } else {
+                    &by_view[..1]
+                },
                 &verts,
                 spine.context,
                 start,
@@ -758,9 +777,14 @@ pub fn register(
             }
         };
         let finals = [rigid.run.levels.len().saturating_sub(1)];
+        let rigid_shots = if settings.rigid_spine_all_views {
+            &shot_views[..]
+        } else {
+            &shot_views[..1]
+        };
         let s = t.elapsed().as_secs_f64();
         report(
-            StageReport::new("rigid_spine", rigid.run.levels, &finals, &shot_views[..1], n_views, s),
+            StageReport::new("rigid_spine", rigid.run.levels, &finals, rigid_shots, n_views, s),
             &mut stages,
         );
         rigid_spine = Some(rigid.pose);
@@ -787,9 +811,11 @@ pub fn register(
         );
         final_spine_stage = Some(stages.len() - 1);
         let mut poses = vbv.pose;
+        let mut refined = false;
         if let (Some(vr), Some(dm), Some(d0)) = (&settings.view_refine, device_model, device_pose)
             && n_views > 1
         {
+            refined = true;
             // Each side view refined on its spine and device images at once, the vertebrae and
             // the device configurations where the registrations put them in the reference view:
             // the device alone fixes a view's rotation poorly over the 200 mm from the device to
@@ -852,15 +878,6 @@ pub fn register(
             }
             // The device and the vertebrae again, in the refined views, from their estimates:
             // the schedules' σ halved.
-            let halved = |s: &Schedule| {
-                let mut s = s.clone();
-                for l in &mut s.levels {
-                    for x in &mut l.sigma {
-                        *x *= 0.5;
-                    }
-                }
-                s
-            };
             let device_again = halved(&settings.device_refine);
             let vertebra_again = VertebraSettings {
                 schedule: halved(&settings.vertebra.schedule),
@@ -924,6 +941,32 @@ pub fn register(
             final_spine_stage = Some(stages.len() - 1);
             poses = vbv.pose;
         }
+        if !refined && settings.vertebra_again {
+            let again = VertebraSettings {
+                schedule: halved(&settings.vertebra.schedule),
+                sweeps: settings.vertebra.sweeps,
+            };
+            let t = Instant::now();
+            let vbv = workflows::vertebra_by_vertebra(
+                &by_view,
+                &verts,
+                spine.context.map(|c| (c, rigid.pose)),
+                &poses,
+                &again,
+                seed.wrapping_add(4),
+            )
+            .map_err(|e| setting(format!("vertebra-by-vertebra registration (second pass): {e}")))?;
+            let finals: Vec<usize> = (0..verts.len())
+                .map(|m| vbv.run.levels.len() - (verts.len() - m - 1) * per - 1)
+                .collect();
+            let s = t.elapsed().as_secs_f64();
+            report(
+                StageReport::new("vertebra_by_vertebra", vbv.run.levels, &finals, &shot_views, n_views, s),
+                &mut stages,
+            );
+            final_spine_stage = Some(stages.len() - 1);
+            poses = vbv.pose;
+        }
         vertebrae = spine
             .vertebrae
             .iter()
@@ -961,6 +1004,17 @@ pub fn register(
         stages,
         quality,
     })
+}
+
+/// A schedule with every level's σ halved (a stage started from an earlier stage's estimate).
+fn halved(s: &Schedule) -> Schedule {
+    let mut s = s.clone();
+    for l in &mut s.levels {
+        for x in &mut l.sigma {
+            *x *= 0.5;
+        }
+    }
+    s
 }
 
 #[cfg(test)]
@@ -1016,6 +1070,8 @@ mod tests {
             subtract_spine: false,
             device_per_config: None,
             view_refine: None,
+            rigid_spine_all_views: false,
+            vertebra_again: false,
         }
     }
 
@@ -1321,36 +1377,39 @@ mod tests {
         );
     }
 
-    /// With the view refinement and the per-configuration stage: the stages run in the
-    /// documented order, the quality reads the last device and vertebra stages, the spine
-    /// starts relative to the registered device, and each configuration gets its own pose.
-    #[test]
-    fn the_view_refinement_registers_the_device_and_vertebrae_again_in_the_refined_views() {
-        let scene = device_scene();
-        let prepared = PreparedVolume::new(&scene.model);
-        let vol = phantom::<Ct>();
-        let spine_prepared = PreparedVolume::new(&vol);
-        // The spine 40 mm beyond the device along the beam, turned a little.
-        let spine_truth: Pose<Carm, Ct> = Pose::from_parts(
+    /// The spine (one phantom vertebra) 40 mm beyond the device along the beam, turned a little.
+    fn spine_truth() -> Pose<Carm, Ct> {
+        Pose::from_parts(
             Vector3::new(2.0, -3.0, 730.0),
             UnitQuaternion::from_euler_angles(0.1, -0.2, 0.3),
-        );
-        let spine_images: Vec<Image> = scene
+        )
+    }
+
+    /// The spine's image in each of the scene's views.
+    fn spine_images(scene: &DeviceScene, vol: &Volume<Ct>) -> Vec<Image> {
+        scene
             .views
             .iter()
             .map(|v| {
                 render(
                     &camera(),
-                    &[DrrObject::new(&vol, spine_truth).in_view(v)],
+                    &[DrrObject::new(vol, spine_truth()).in_view(v)],
                     &DrrSettings::default(),
                 )
             })
-            .collect();
-        let mut settings = small_settings();
-        settings.device_per_config = Some(one_level());
-        settings.view_refine = Some(one_level());
-        let mut problem = device_problem(&scene, &prepared);
-        for (k, image) in spine_images.iter().enumerate() {
+            .collect()
+    }
+
+    /// Adds the spine images and the vertebra to the device problem, the spine started
+    /// relative to the device `offset` (in `C0`) away from its truth.
+    fn add_spine<'a>(
+        problem: &mut IntraopProblem<'a>,
+        scene: &DeviceScene,
+        images: &'a [Image],
+        spine: &'a PreparedVolume<Ct>,
+        offset: Vector3<f64>,
+    ) {
+        for (k, image) in images.iter().enumerate() {
             problem.images.push(IntraopImage {
                 image,
                 geometry: camera(),
@@ -1360,19 +1419,96 @@ mod tests {
             });
         }
         let device_truth: Pose<Carm, Device> = Pose::from_isometry(*scene.init[0].isometry());
-        let offset = Pose::<Carm, Carm>::from_parts(Vector3::new(1.0, 0.5, -1.0), UnitQuaternion::identity());
-        let d0_from_ct: Pose<Device, Ct> = device_truth.inverse() * offset * spine_truth;
+        let offset = Pose::<Carm, Carm>::from_parts(offset, UnitQuaternion::identity());
+        let d0_from_ct: Pose<Device, Ct> = device_truth.inverse() * offset * spine_truth();
         problem.spine = Some(IntraopSpine {
             vertebrae: vec![SpineObject {
                 name: "v".into(),
                 object: VertebraObject {
-                    volume: &spine_prepared,
+                    volume: spine,
                     centroid: Point::origin(),
                 },
             }],
             context: None,
         });
         problem.init.spine = Some(SpineInit::RelativeToDevice(d0_from_ct));
+    }
+
+    /// The rigid spine in every view and a second vertebra pass: the stages in order, the rigid
+    /// spine's cost read in both views, the second pass's levels the quality's.
+    #[test]
+    fn the_rigid_spine_can_use_every_view_and_the_vertebrae_a_second_pass() {
+        let scene = device_scene();
+        let prepared = PreparedVolume::new(&scene.model);
+        let vol = phantom::<Ct>();
+        let spine_prepared = PreparedVolume::new(&vol);
+        let images = spine_images(&scene, &vol);
+        let mut problem = device_problem(&scene, &prepared);
+        add_spine(
+            &mut problem,
+            &scene,
+            &images,
+            &spine_prepared,
+            Vector3::new(1.0, 0.5, -4.0),
+        );
+        let mut settings = small_settings();
+        settings.device_per_config = Some(one_level());
+        let one = register(&problem, &settings, &mut |_| {}).unwrap();
+        let rigid = |r: &IntraopResult| r.stages.iter().find(|s| s.stage == "rigid_spine").unwrap().clone();
+        assert!(rigid(&one).view_cost[0].is_some() && rigid(&one).view_cost[1].is_none());
+        settings.rigid_spine_all_views = true;
+        settings.vertebra_again = true;
+        let got = register(&problem, &settings, &mut |_| {}).unwrap();
+        let names: Vec<&str> = got.stages.iter().map(|s| s.stage.as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "joint_device_view0",
+                "joint_device_view1",
+                "multi_view_device",
+                "device_per_config",
+                "rigid_spine",
+                "vertebra_by_vertebra",
+                "vertebra_by_vertebra"
+            ]
+        );
+        assert!(rigid(&got).view_cost.iter().all(Option::is_some));
+        assert_ne!(rigid(&got).levels, rigid(&one).levels);
+        let last = &got.stages[6];
+        for k in 0..2 {
+            let worst = [&got.stages[2], &got.stages[3], last]
+                .iter()
+                .filter_map(|s| s.view_cost[k])
+                .fold(f64::MIN, f64::max);
+            assert_eq!(got.quality.view_cost[k], Some(worst));
+        }
+        // The second pass starts from the first's pose with the σ halved.
+        let first = got.stages[5].levels.last().unwrap();
+        let second = last.levels.last().unwrap();
+        assert_ne!(first.shot_similarity, second.shot_similarity);
+    }
+
+    /// With the view refinement and the per-configuration stage: the stages run in the
+    /// documented order, the quality reads the last device and vertebra stages, the spine
+    /// starts relative to the registered device, and each configuration gets its own pose.
+    #[test]
+    fn the_view_refinement_registers_the_device_and_vertebrae_again_in_the_refined_views() {
+        let scene = device_scene();
+        let prepared = PreparedVolume::new(&scene.model);
+        let vol = phantom::<Ct>();
+        let spine_prepared = PreparedVolume::new(&vol);
+        let spine_images = spine_images(&scene, &vol);
+        let mut settings = small_settings();
+        settings.device_per_config = Some(one_level());
+        settings.view_refine = Some(one_level());
+        let mut problem = device_problem(&scene, &prepared);
+        add_spine(
+            &mut problem,
+            &scene,
+            &spine_images,
+            &spine_prepared,
+            Vector3::new(1.0, 0.5, -1.0),
+        );
         let got = register(&problem, &settings, &mut |_| {}).unwrap();
         let names: Vec<&str> = got.stages.iter().map(|s| s.stage.as_str()).collect();
         assert_eq!(

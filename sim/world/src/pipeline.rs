@@ -19,12 +19,12 @@
 //! 3. the multi-view device registration (eq. 1 per view, then eq. 2) from the nominal set-up
 //!    (`T_{Ck←D0} ≈ V_k^nom · T_{C0←RB}^nom · FK(q_0) · T^F_DF · T^DF_D`) gives `T_{C0←D0}` and
 //!    recovers the views `T_{Ck←C0}`;
-//! 4. the rigid spine (eq. 3) in the reference view, started relative to the registered device
-//!    from the plan's nominal placement (`T_{C0←CT} ≈ T_{C0←D0} · (FK(q_0) · T^F_D)⁻¹ ·
-//!    T^RB_CT,nom`), then vertebra-by-vertebra (eq. 4) in every view;
-//! 5. each side view refined on its spine and device images together, then the multi-view
-//!    device, each configuration on its own (the device poses the controller checks against the
-//!    tracker) and vertebra-by-vertebra again in the refined views;
+//! 4. each configuration on its own in every view (the device poses the controller checks
+//!    against the tracker);
+//! 5. the rigid spine (eq. 3) in every view at once (the views as the device recovered them),
+//!    started relative to the registered device from the plan's nominal placement
+//!    (`T_{C0←CT} ≈ T_{C0←D0} · (FK(q_0) · T^F_D)⁻¹ · T^RB_CT,nom`), then vertebra-by-vertebra
+//!    (eq. 4) in every view, twice;
 //! 6. the spine into the patient reference frame as the paper chains it:
 //!    `T^SF_CT,m = T^SF_D0 · T_{C0←D0}⁻¹ · T_{C0←CT,m}`, with `T^SF_D0` from the tracker and the
 //!    calibration.
@@ -186,11 +186,12 @@ pub struct PipelineSettings {
 const DEG: f64 = core::f64::consts::PI / 180.0;
 
 impl PipelineSettings {
-    /// The simulated procedure's settings on a 2-core machine (docs/simulation.md): each device
-    /// image minus its view's spine image; per view the standard two levels (λ 12 × 40 coarse,
-    /// 30 fine generations); a fine multi-view level; each configuration on its own from a 0.5°
-    /// / 0.5 mm σ; a coarse rigid spine (4 mm DRR step) started from the registered device;
-    /// one fine level per vertebra from a 2° / 2 mm σ. The fine levels stop on a CMA-ES TolX
+    /// The simulated procedure's settings on a 2-core machine (docs/simulation.md): the device
+    /// images as acquired (the anatomy in them); per view the standard two levels (λ 12 × 40
+    /// coarse, 30 fine generations); a fine multi-view level; each configuration on its own
+    /// from a 0.5° / 0.5 mm σ; a coarse rigid spine (4 mm DRR step) in all views at once,
+    /// started from the registered device; one fine level per vertebra from a 2° / 2 mm σ, two
+    /// passes (the second from 1° / 1 mm). The fine levels stop on a CMA-ES TolX
     /// of 0.25 (original units, as xreg's: 0.25 mm of translation spread; the rotations' is
     /// always met there, and the controller checks the final rotation spread itself).
     #[must_use]
@@ -225,6 +226,9 @@ impl PipelineSettings {
         let mut intraop = IntraopSettings::standard();
         intraop.crop_px = 50;
         intraop.device = device;
+        // The multi-view device's budget: 60 generations (it stops on its tolerance first on
+        // most seeds; seed 7 of the simulated procedure hit 30 with an accurate result).
+        device_refine.levels[0].max_iterations = 60;
         intraop.device_refine = device_refine;
         intraop.device_per_config = Some(device_check);
         intraop.rigid_spine = rigid;
@@ -233,24 +237,18 @@ impl PipelineSettings {
             sweeps: 1,
         };
         intraop.subtract_spine = false;
-        // The view refinement: a coarse level (a side view recovered from the device alone
-        // was measured 1.5° off, its spine cost 0.96), then a fine one; DRR step 2 mm.
-        let mut view = std.clone();
-        view.step_mm = 2.0;
-        view.levels[0].population = 12;
-        view.levels[0].sigma = [2.0 * DEG, 2.0 * DEG, 2.0 * DEG, 4.0, 4.0, 8.0];
-        view.levels[0].max_iterations = 30;
-        view.levels[0].margin_mm = 15.0;
-        view.levels[0].step_factor = 1.0;
-        view.levels[1].sigma = [0.5 * DEG, 0.5 * DEG, 0.5 * DEG, 1.0, 1.0, 2.0];
-        view.levels[1].max_iterations = 30;
-        view.levels[1].tol_x = 0.25;
-        intraop.view_refine = Some(view);
+        // The rigid spine in all three views at once, then vertebra-by-vertebra twice (the
+        // second from the first's poses, σ halved); no view refinement: the views the device
+        // recovers put the vertebrae within 0.1–0.3 mm (projected) of the truth, and refining
+        // the side views on the spine moved them off (docs/simulation.md, seeds 4 and 8).
+        intraop.rigid_spine_all_views = true;
+        intraop.vertebra_again = true;
+        intraop.view_refine = None;
         Self { seed, intraop }
     }
 
     /// The smallest useful settings (tests): every level at ds 0.125 with a handful of
-    /// generations (the view refinement one such level), no per-configuration stage.
+    /// generations, one vertebra pass, no per-configuration stage.
     #[must_use]
     pub fn tiny(seed: u64) -> Self {
         let mut s = Self::fast(seed);
@@ -275,6 +273,7 @@ impl PipelineSettings {
             }
         }
         i.device_per_config = None;
+        i.vertebra_again = false;
         s
     }
 

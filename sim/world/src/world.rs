@@ -379,6 +379,11 @@ pub struct ScenarioConfig {
     /// The calibration the controller is given (`None`: the true chain, [`true_chain`]). The
     /// world's physics always uses the truth.
     pub calibration: Option<Calibration>,
+    /// How many times the scripted operator answers a rejected registration (an H1 hold before
+    /// any line motion) by re-acquiring: Resume, which takes new images in every view and asks
+    /// for a new registration, as a person re-checks the views and re-shoots them. After that
+    /// many rejections the hold is left to a person, which ends the run.
+    pub reacquisitions: u8,
 }
 
 impl Default for ScenarioConfig {
@@ -397,6 +402,7 @@ impl Default for ScenarioConfig {
             max_time_ns: 600 * S,
             pace: None,
             calibration: None,
+            reacquisitions: 1,
         }
     }
 }
@@ -1017,8 +1023,10 @@ impl Scenario {
     /// The scripted operator, 2 s into a Hold once every injected fault has been over for
     /// 100 ms: resumes after stale data (H5: tracker, robot state, a lost image) and after a
     /// robot protective stop or a pause (H8); resumes after patient motion (H6: re-acquisition,
-    /// when the needle is outside) or else retracts; retracts after a force stop (H7); leaves
-    /// any other hold (H1 registration, H2, H3, H4, H10) to a person, which ends the run. 2 s
+    /// when the needle is outside) or else retracts; retracts after a force stop (H7);
+    /// re-acquires after a rejected registration (H1) up to [`ScenarioConfig::reacquisitions`]
+    /// times; leaves any other hold (H1 beyond that, H2, H3, H4, H10) to a person, which ends
+    /// the run. 2 s
     /// into a SafeStop, once the robot is out of its e-stop, it retracts (ending the procedure,
     /// aborted); if that is refused the run ends.
     #[allow(clippy::too_many_lines)]
@@ -1033,6 +1041,7 @@ impl Scenario {
         let mut prev_tip: Option<(u64, Point<PatientRef>, u8)> = None;
         let mut moved_while_stale = false;
         let mut hold_since: Option<u64> = None;
+        let mut reacquisitions_left = self.cfg.reacquisitions;
         let mut dropout_started = None;
         let mut operator_log = Vec::new();
         let mut robot_normal = true;
@@ -1147,6 +1156,13 @@ impl Scenario {
                                     }
                                 }
                                 Hazard::H7Force => self.operate(now, Operator::Retract, &mut operator_log),
+                                Hazard::H1Registration if reacquisitions_left > 0 => {
+                                    reacquisitions_left -= 1;
+                                    self.operate(now, Operator::Resume, &mut operator_log);
+                                    if self.controller.phase().kind() == PhaseKind::Hold {
+                                        break;
+                                    }
+                                }
                                 _ => break,
                             }
                             hold_since = None;
