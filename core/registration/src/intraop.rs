@@ -788,29 +788,17 @@ pub fn register(
             &mut stages,
         );
         rigid_spine = Some(rigid.pose);
-        let t = Instant::now();
         let est = vec![rigid.pose; verts.len()];
-        let vbv = workflows::vertebra_by_vertebra(
-            &by_view,
-            &verts,
-            spine.context.map(|c| (c, rigid.pose)),
-            &est,
-            &settings.vertebra,
-            seed.wrapping_add(2),
-        )
-        .map_err(|e| setting(format!("vertebra-by-vertebra registration: {e}")))?;
-        // Each vertebra's final level, in the last sweep (the earlier sweeps' are superseded).
-        let per = settings.vertebra.schedule.levels.len();
-        let finals: Vec<usize> = (0..verts.len())
-            .map(|m| vbv.run.levels.len() - (verts.len() - m - 1) * per - 1)
-            .collect();
-        let s = t.elapsed().as_secs_f64();
-        report(
-            StageReport::new("vertebra_by_vertebra", vbv.run.levels, &finals, &shot_views, n_views, s),
-            &mut stages,
-        );
+        let pass = VertebraPass {
+            images: &by_view,
+            vertebrae: &verts,
+            context: spine.context.map(|c| (c, rigid.pose)),
+            shot_views: &shot_views,
+            n_views,
+        };
+        let (r, mut poses) = pass.run(&est, &settings.vertebra, seed.wrapping_add(2), "")?;
+        report(r, &mut stages);
         final_spine_stage = Some(stages.len() - 1);
-        let mut poses = vbv.pose;
         let mut refined = false;
         if let (Some(vr), Some(dm), Some(d0)) = (&settings.view_refine, device_model, device_pose)
             && n_views > 1
@@ -920,52 +908,34 @@ pub fn register(
                 );
                 config_stage = Some(stages.len() - 1);
             }
-            let t = Instant::now();
-            let vbv = workflows::vertebra_by_vertebra(
-                &by_view,
-                &verts,
-                spine.context.map(|c| (c, rigid.pose)),
-                &poses,
-                &vertebra_again,
-                seed.wrapping_add(4),
-            )
-            .map_err(|e| setting(format!("vertebra-by-vertebra registration (refined views): {e}")))?;
-            let finals: Vec<usize> = (0..verts.len())
-                .map(|m| vbv.run.levels.len() - (verts.len() - m - 1) * per - 1)
-                .collect();
-            let s = t.elapsed().as_secs_f64();
-            report(
-                StageReport::new("vertebra_by_vertebra", vbv.run.levels, &finals, &shot_views, n_views, s),
-                &mut stages,
-            );
+            let pass = VertebraPass {
+                images: &by_view,
+                vertebrae: &verts,
+                context: spine.context.map(|c| (c, rigid.pose)),
+                shot_views: &shot_views,
+                n_views,
+            };
+            let (r, p) = pass.run(&poses, &vertebra_again, seed.wrapping_add(4), " (refined views)")?;
+            report(r, &mut stages);
             final_spine_stage = Some(stages.len() - 1);
-            poses = vbv.pose;
+            poses = p;
         }
         if !refined && settings.vertebra_again {
             let again = VertebraSettings {
                 schedule: halved(&settings.vertebra.schedule),
                 sweeps: settings.vertebra.sweeps,
             };
-            let t = Instant::now();
-            let vbv = workflows::vertebra_by_vertebra(
-                &by_view,
-                &verts,
-                spine.context.map(|c| (c, rigid.pose)),
-                &poses,
-                &again,
-                seed.wrapping_add(4),
-            )
-            .map_err(|e| setting(format!("vertebra-by-vertebra registration (second pass): {e}")))?;
-            let finals: Vec<usize> = (0..verts.len())
-                .map(|m| vbv.run.levels.len() - (verts.len() - m - 1) * per - 1)
-                .collect();
-            let s = t.elapsed().as_secs_f64();
-            report(
-                StageReport::new("vertebra_by_vertebra", vbv.run.levels, &finals, &shot_views, n_views, s),
-                &mut stages,
-            );
+            let pass = VertebraPass {
+                images: &by_view,
+                vertebrae: &verts,
+                context: spine.context.map(|c| (c, rigid.pose)),
+                shot_views: &shot_views,
+                n_views,
+            };
+            let (r, p) = pass.run(&poses, &again, seed.wrapping_add(4), " (second pass)")?;
+            report(r, &mut stages);
             final_spine_stage = Some(stages.len() - 1);
-            poses = vbv.pose;
+            poses = p;
         }
         vertebrae = spine
             .vertebrae
@@ -1004,6 +974,46 @@ pub fn register(
         stages,
         quality,
     })
+}
+
+/// One vertebra-by-vertebra stage over the spine images: its report (each vertebra's final
+/// level in the last sweep) and the poses.
+struct VertebraPass<'a, 'v> {
+    images: &'a [PreparedImage],
+    vertebrae: &'a [VertebraObject<'v>],
+    context: Option<(&'v PreparedVolume<Ct>, Pose<Carm, Ct>)>,
+    shot_views: &'a [usize],
+    n_views: usize,
+}
+
+impl VertebraPass<'_, '_> {
+    /// Runs the pass from `start`; `what` names it in an error (after "vertebra-by-vertebra
+    /// registration").
+    fn run(
+        &self,
+        start: &[Pose<Carm, Ct>],
+        settings: &VertebraSettings,
+        seed: u64,
+        what: &str,
+    ) -> Result<(StageReport, Vec<Pose<Carm, Ct>>), RegistrationError> {
+        let t = Instant::now();
+        let vbv = workflows::vertebra_by_vertebra(self.images, self.vertebrae, self.context, start, settings, seed)
+            .map_err(|e| setting(format!("vertebra-by-vertebra registration{what}: {e}")))?;
+        // Each vertebra's final level, in the last sweep (the earlier sweeps' are superseded).
+        let per = settings.schedule.levels.len();
+        let n = self.vertebrae.len();
+        let finals: Vec<usize> = (0..n).map(|m| vbv.run.levels.len() - (n - m - 1) * per - 1).collect();
+        let s = t.elapsed().as_secs_f64();
+        let r = StageReport::new(
+            "vertebra_by_vertebra",
+            vbv.run.levels,
+            &finals,
+            self.shot_views,
+            self.n_views,
+            s,
+        );
+        Ok((r, vbv.pose))
+    }
 }
 
 /// A schedule with every level's σ halved (a stage started from an earlier stage's estimate).
