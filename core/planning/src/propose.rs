@@ -26,10 +26,13 @@
 //!    [`ProposeConfig::zone_height_mm`]). Along `p̂` the prism spans from the body's posterior
 //!    wall (the posterolateral disc margin, Kambin's base) back by [`ProposeConfig::zone_depth_mm`].
 //!    Nerves are not segmented: the nerve line is an approximation from bone landmarks.
-//! 5. **Target**: the zone's centroid (the paper's targets were "at the centre of each safety
-//!    zone"), moved, when that is closer than [`ProposeConfig::target_room_mm`] to bone, to the
-//!    nearest point of a 0.5 mm grid inside the zone (at least `zone_margin` deep) that has that
-//!    room.
+//! 5. **Target**: the deepest point of a 0.5 mm grid inside the zone (farthest from every face,
+//!    at least `zone_margin` deep) that is [`ProposeConfig::target_room_mm`] from bone; among
+//!    equally deep points (to 0.01 mm) the one nearest the zone's centroid. The paper's targets
+//!    were "at the centre of each safety zone"; the deepest point is the centre that leaves the
+//!    most room for a tip error in every direction (the centroid of a thin triangle can be
+//!    close to its long side, and the nearest roomy point to the centroid was 1.0 mm from a
+//!    face on two of the example CT's zones, so a 1 mm tip error could leave them).
 //! 6. **Trajectory**: from posterolateral, `θ` from the sagittal plane (`out = cos θ p̂ + sin θ l̂`),
 //!    `θ` tried in [`ProposeConfig::thetas_deg`] order and tilted towards `±(l̂ × p̂)` by
 //!    [`ProposeConfig::tilts_deg`] (positive: the entry cranial of the target); the first whose path keeps
@@ -440,7 +443,7 @@ pub fn propose_site(
         let centre_s = s_inf - h / 3.0;
         let centre_p = 0.5 * (p0 + p1);
         let centre = at(centre_l, centre_p, centre_s);
-        let mut cands: Vec<(f64, usize, Vector3<f64>, f64)> = Vec::new();
+        let mut cands: Vec<(f64, f64, Vector3<f64>, f64)> = Vec::new();
         let span = |a: f64, b: f64| {
             let k = ((b - a) / 0.5).ceil() as i32;
             (0..=k).map(move |i| a + f64::from(i) * 0.5)
@@ -454,14 +457,18 @@ pub fn propose_site(
                     }
                     let room = field.centre_distance_at(&pt(q));
                     if room >= cfg.target_room_mm {
-                        let n = cands.len();
-                        cands.push(((q - centre).norm(), n, q, room));
+                        // Depth to 0.01 mm, so that points equally deep up to rounding (e.g.
+                        // along the prism's axis) are ordered by their distance to the centroid.
+                        let depth = (-zone.signed_depth(&[q.x, q.y, q.z]) * 100.0).round();
+                        cands.push((depth, (q - centre).norm(), q, room));
                     }
                 }
             }
         }
-        cands.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
-        // Candidates at least 1.5 mm apart, nearest to the centroid first.
+        // Deepest first (the most room for a tip error in every direction), then nearest to
+        // the centroid; the grid order breaks exact ties (the sort is stable).
+        cands.sort_by(|x, y| y.0.total_cmp(&x.0).then(x.1.total_cmp(&y.1)));
+        // Candidates at least 1.5 mm apart, deepest first.
         let mut picked: Vec<(Vector3<f64>, f64)> = Vec::new();
         for c in &cands {
             if picked.len() < cfg.max_candidates && picked.iter().all(|(q, _)| (q - c.2).norm() >= 1.5) {
