@@ -190,7 +190,10 @@ impl Default for RegistrationChecks {
             max_tracker_disagreement_mm: 2.0,
             max_tracker_disagreement_rad: 2.0 * DEG,
             max_intervertebral_mm: 6.0,
-            max_intervertebral_rad: 12.0 * DEG,
+            // Above the simulated OR's spine deformation (the paper's ±5° per axis per vertebra
+            // gives up to 15.4° between neighbours; 4.8 % of procedures exceed 12°), with room
+            // for the registration's error; a wrong-level or flipped vertebra is far beyond it.
+            max_intervertebral_rad: 18.0 * DEG,
             max_age_ns: 30 * 60 * S,
             timeout_ns: 120 * S,
         }

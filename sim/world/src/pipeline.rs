@@ -740,4 +740,55 @@ mod tests {
         let (mm, _) = devices[0].validate().unwrap().difference(&sf_from_d0);
         assert!(mm < 1e-9);
     }
+
+    /// H1's intervertebral limits sit above what the simulated OR's spine deformation (the
+    /// paper's ±5° per axis per vertebra, [`crate::OrSettings::deform_deg`]) puts between
+    /// neighbours, so an exact registration is never rejected by them: over 2000 drawn spines
+    /// of five vertebrae 30 mm apart the worst neighbour motion, measured as the pipeline
+    /// measures it, stays 2° (the registration's error) below the limit. The old 12° limit
+    /// rejected a few percent of exact registrations.
+    #[test]
+    fn the_intervertebral_limits_pass_every_simulated_spine_deformation() {
+        use foramen_imaging::xray::{SpineDeformation, random_spine_deformation};
+        use rand::SeedableRng;
+        let deg = crate::OrSettings::new(1).deform_deg;
+        assert!(deg >= 5.0, "the paper's deformation is ±5°, the OR's {deg}°");
+        let limits = foramen_controller::config::RegistrationChecks::default();
+        let frames: Vec<Pose<Ct, Vertebra>> = (0..5)
+            .map(|m| pose([0.0, 80.0, -250.0 - 30.0 * f64::from(m)], [0.0, 0.0, 0.0]))
+            .collect();
+        let bounds = SpineDeformation {
+            max_rotation_deg: [deg; 3],
+            max_translation_mm: [0.0; 3],
+        };
+        let c0_from_d0: Pose<Carm, Device> = pose([0.0, 0.0, 420.0], [0.0, 0.0, 0.0]);
+        let sf_from_c0: Pose<PatientRef, Carm> = pose([0.0, 0.0, 900.0], [0.0, 0.0, 0.0]);
+        let (mut worst_rad, mut worst_mm, mut above_12) = (0.0f64, 0.0f64, 0usize);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+        for _ in 0..2000 {
+            let d = random_spine_deformation(&frames, &bounds, &mut rng).unwrap();
+            let registered: Vec<Pose<Carm, Ct>> = d
+                .iter()
+                .map(|v| sf_from_c0.inverse() * pose::<PatientRef, Ct>([0.0; 3], [0.0; 3]) * v.moved_from_original)
+                .collect();
+            let (objects, _) =
+                into_patient_frame(sf_from_c0 * c0_from_d0, &c0_from_d0, &registered, &frames, &[]).unwrap();
+            let rad = objects.iter().map(|o| o.intervertebral_rad).fold(0.0, f64::max);
+            worst_rad = worst_rad.max(rad);
+            worst_mm = worst_mm.max(objects.iter().map(|o| o.intervertebral_mm).fold(0.0, f64::max));
+            above_12 += usize::from(rad > 12f64.to_radians());
+        }
+        eprintln!(
+            "worst neighbour motion {:.2}° / {worst_mm:.2} mm, {above_12} of 2000 spines above 12°",
+            worst_rad.to_degrees()
+        );
+        assert!(
+            worst_rad + 2f64.to_radians() <= limits.max_intervertebral_rad,
+            "worst {:.2}° vs limit {:.2}°",
+            worst_rad.to_degrees(),
+            limits.max_intervertebral_rad.to_degrees()
+        );
+        assert!(worst_mm + 1.0 <= limits.max_intervertebral_mm, "worst {worst_mm:.2} mm");
+        assert!(above_12 > 20, "{above_12} of 2000 above 12°");
+    }
 }
