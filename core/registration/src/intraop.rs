@@ -864,13 +864,9 @@ pub fn register(
             for (p, k) in by_view.iter_mut().zip(&shot_views) {
                 p.view_from_ref = views[*k];
             }
-            // The device and the vertebrae again, in the refined views, from their estimates:
-            // the schedules' σ halved.
+            // The device again, in the refined views, from its estimate: the schedule's σ halved
+            // (the vertebrae follow below).
             let device_again = halved(&settings.device_refine);
-            let vertebra_again = VertebraSettings {
-                schedule: halved(&settings.vertebra.schedule),
-                sweeps: settings.vertebra.sweeps,
-            };
             let t = Instant::now();
             let r = workflows::device_in_views(
                 &device_views,
@@ -908,19 +904,10 @@ pub fn register(
                 );
                 config_stage = Some(stages.len() - 1);
             }
-            let pass = VertebraPass {
-                images: &by_view,
-                vertebrae: &verts,
-                context: spine.context.map(|c| (c, rigid.pose)),
-                shot_views: &shot_views,
-                n_views,
-            };
-            let (r, p) = pass.run(&poses, &vertebra_again, seed.wrapping_add(4), " (refined views)")?;
-            report(r, &mut stages);
-            final_spine_stage = Some(stages.len() - 1);
-            poses = p;
         }
-        if !refined && settings.vertebra_again {
+        // The vertebrae again from their estimates, the schedule's σ halved: in the refined views
+        // when they were refined, or as a second pass.
+        if refined || settings.vertebra_again {
             let again = VertebraSettings {
                 schedule: halved(&settings.vertebra.schedule),
                 sweeps: settings.vertebra.sweeps,
@@ -932,7 +919,8 @@ pub fn register(
                 shot_views: &shot_views,
                 n_views,
             };
-            let (r, p) = pass.run(&poses, &again, seed.wrapping_add(4), " (second pass)")?;
+            let what = if refined { " (refined views)" } else { " (second pass)" };
+            let (r, p) = pass.run(&poses, &again, seed.wrapping_add(4), what)?;
             report(r, &mut stages);
             final_spine_stage = Some(stages.len() - 1);
             poses = p;
