@@ -191,8 +191,10 @@ impl Default for RegistrationChecks {
             max_tracker_disagreement_rad: 2.0 * DEG,
             max_intervertebral_mm: 6.0,
             // Above the simulated OR's spine deformation (the paper's ±5° per axis per vertebra
-            // gives up to 15.4° between neighbours; 4.8 % of procedures exceed 12°), with room
-            // for the registration's error; a wrong-level or flipped vertebra is far beyond it.
+            // gave up to 14.7° between neighbours over 2000 drawn spines, 4.5 % of them above
+            // 12°: the test `the_intervertebral_limits_pass_every_simulated_spine_deformation`),
+            // with room for the registration's error; a wrong-level or flipped vertebra is far
+            // beyond it.
             max_intervertebral_rad: 18.0 * DEG,
             max_age_ns: 30 * 60 * S,
             timeout_ns: 120 * S,
