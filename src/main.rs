@@ -200,6 +200,12 @@ struct SimulateArgs {
     /// Tracker marker noise, 3D RMS (mm).
     #[arg(long, default_value_t = 0.25)]
     tracker_noise_mm: f64,
+    /// The patient's breathing: peak anterior–posterior displacement of the anatomy against
+    /// the patient reference marker (mm; half of it cranio-caudal, period about 4 s, phase from
+    /// the seed; 0, the default: a still patient, as the paper assumes; docs/simulation.md has
+    /// what 0.5 mm does to the registration, whose views then see the spine at different phases).
+    #[arg(long, default_value_t = 0.0)]
+    breathing_mm: f64,
     /// Standard deviation of the simulated robot's DH length errors (mm).
     #[arg(long, default_value_t = 1.0)]
     dh_error_mm: f64,
@@ -548,6 +554,7 @@ fn scenario_config(args: &SimulateArgs, seed: u64) -> ScenarioConfig {
         tracker_noise_mm: args.tracker_noise_mm,
         dh_error_mm: args.dh_error_mm,
         dh_error_rad: args.dh_error_rad,
+        breathing_mm: args.breathing_mm,
         pace: args.pace,
         ..ScenarioConfig::default()
     };
@@ -566,6 +573,13 @@ fn scenario_config(args: &SimulateArgs, seed: u64) -> ScenarioConfig {
 fn simulate(args: &SimulateArgs) -> ExitCode {
     let mut all_ok = true;
     let mut errors = Vec::new();
+    if !(args.breathing_mm.is_finite() && (0.0..=10.0).contains(&args.breathing_mm)) {
+        eprintln!(
+            "error: --breathing-mm {}: the breathing amplitude must be 0–10 mm",
+            args.breathing_mm
+        );
+        return ExitCode::FAILURE;
+    }
     if args.registration == Some(RegistrationArg::Pipeline) && args.fault == Some(FaultArg::BadRegistration) {
         eprintln!("error: --fault bad-registration replaces the registration; it needs --registration perfect");
         return ExitCode::FAILURE;

@@ -299,7 +299,7 @@ fn evaluation_table(ev: &Evaluation) -> Table {
     }
 }
 
-/// The error-budget table: lengths of the three parts and their signed shares along the tip
+/// The error-budget table: lengths of the four parts and their signed shares along the tip
 /// error (which add up to it).
 fn budget_table(r: &RunReport<'_>) -> Table {
     let rows = r
@@ -320,6 +320,7 @@ fn budget_table(r: &RunReport<'_>) -> Table {
                 label,
                 format!("{:.3}", norm(e)),
                 format!("{:.3} ({:+.3})", norm(b.registration), share(b.registration)),
+                format!("{:.3} ({:+.3})", norm(b.motion), share(b.motion)),
                 format!("{:.3} ({:+.3})", norm(b.calibration), share(b.calibration)),
                 format!("{:.3} ({:+.3})", norm(b.control), share(b.control)),
                 format!(
@@ -334,6 +335,7 @@ fn budget_table(r: &RunReport<'_>) -> Table {
             "target",
             "tip error (mm)",
             "registration mm (share)",
+            "breathing mm (share)",
             "calibration mm (share)",
             "control mm (share)",
             "angles reg / cal / ctrl (°)",
@@ -356,6 +358,17 @@ fn sections(r: &RunReport<'_>, pictures: &[(String, String)], overlays: &[(Strin
         o.inputs,
         r.wall_s
     ));
+    let b = &o.breathing;
+    s.text.push(if b.moves() {
+        format!(
+            "Patient: breathing, the anatomy moving against the reference marker by up to {:.2} mm anterior–posterior and {:.2} mm cranio-caudal, period {:.2} s, not gated.",
+            b.amplitude_ct_mm[1],
+            b.amplitude_ct_mm[2],
+            b.period_ns * 1e-9
+        )
+    } else {
+        "Patient: still (no breathing motion).".into()
+    });
     s.text.push(format!(
         "Calibration: {}",
         r.calibration.trim_start_matches("calibration: ").trim()
@@ -392,7 +405,7 @@ fn sections(r: &RunReport<'_>, pictures: &[(String, String)], overlays: &[(Strin
 
     let mut s = section("Error budget");
     s.text.push(
-        "Per target, the tip error vector split by its source (measured in the simulator against its truth, never given to the controller): registration = the believed minus the true target (registered vs true vertebra pose, at the target); calibration = the true tip minus the tip the controller's calibration puts at the true marker pose (at the tip); control = that tip minus the believed target (tracker noise, filtering, the closed loop). Lengths in mm, in brackets the signed share along the tip error (the shares add up to it); angles: believed vs true line, calibrated vs true needle axis, calibrated axis vs believed line."
+        "Per target, the tip error vector split by its source (measured in the simulator against its truth, never given to the controller): registration = the believed minus the true target on the still anatomy (registered vs true vertebra pose at its mean position, at the target); breathing = that target minus where the breathing has it when the insertion completes; calibration = the true tip minus the tip the controller's calibration puts at the true marker pose (at the tip); control = that tip minus the believed target (tracker noise, filtering, the closed loop). Lengths in mm, in brackets the signed share along the tip error (the shares add up to it); angles: believed vs true line, calibrated vs true needle axis, calibrated axis vs believed line."
             .into(),
     );
     if !o.targets.is_empty() {
@@ -949,9 +962,9 @@ pub struct RunsSummary {
     pub orientation_deg: Vec<f64>,
     /// Tips inside their zones.
     pub inside: usize,
-    /// Every completed insertion's error budget: lengths of registration, calibration and
-    /// control (mm).
-    pub budget_mm: Vec<[f64; 3]>,
+    /// Every completed insertion's error budget: lengths of registration, breathing,
+    /// calibration and control (mm).
+    pub budget_mm: Vec<[f64; 4]>,
     /// Registrations the controller rejected (H1 holds), over all procedures.
     pub rejected: usize,
     /// Procedures with at least one rejected registration.
@@ -974,6 +987,7 @@ impl RunsSummary {
         self.budget_mm.extend(outcome.targets.iter().map(|t| {
             [
                 norm(t.budget.registration),
+                norm(t.budget.motion),
                 norm(t.budget.calibration),
                 norm(t.budget.control),
             ]
@@ -1084,18 +1098,20 @@ impl RunsSummary {
         s.push_str(&t.md());
         if !self.budget_mm.is_empty() {
             let n = self.budget_mm.len() as f64;
-            let m = [0, 1, 2].map(|k| self.budget_mm.iter().map(|b| b[k]).sum::<f64>() / n);
-            let mx = [0, 1, 2].map(|k| self.budget_mm.iter().map(|b| b[k]).fold(0.0, f64::max));
+            let m = [0, 1, 2, 3].map(|k| self.budget_mm.iter().map(|b| b[k]).sum::<f64>() / n);
+            let mx = [0, 1, 2, 3].map(|k| self.budget_mm.iter().map(|b| b[k]).fold(0.0, f64::max));
             let _ = write!(
                 s,
-                "\nerror budget over {} insertions, mean (max) length: registration {:.3} ({:.3}) mm, calibration {:.3} ({:.3}) mm, control {:.3} ({:.3}) mm\n",
+                "\nerror budget over {} insertions, mean (max) length: registration {:.3} ({:.3}) mm, breathing {:.3} ({:.3}) mm, calibration {:.3} ({:.3}) mm, control {:.3} ({:.3}) mm\n",
                 self.budget_mm.len(),
                 m[0],
                 mx[0],
                 m[1],
                 mx[1],
                 m[2],
-                mx[2]
+                mx[2],
+                m[3],
+                mx[3]
             );
         }
         let _ = writeln!(

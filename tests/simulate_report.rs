@@ -94,3 +94,59 @@ fn three_seeded_procedures_meet_the_targets_and_their_reports_reproduce() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_breathing_patient_is_reported_and_booked_and_a_bad_amplitude_is_refused() {
+    // Two procedures with 0.5 mm of breathing (perfect registration of the still anatomy):
+    // the report says the patient breathes, the budget books it, the targets still hold.
+    let dir = std::env::temp_dir().join(format!("foramen-simulate-breathing-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let rep = dir.join("rep");
+    let o = Command::new(BIN)
+        .args([
+            "simulate",
+            "--registration",
+            "perfect",
+            "--runs",
+            "2",
+            "--breathing-mm",
+            "0.5",
+            "--no-log",
+            "--report",
+        ])
+        .arg(&rep)
+        .output()
+        .expect("run foramen simulate");
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{out}\n{}", String::from_utf8_lossy(&o.stderr));
+    assert!(out.contains("targets: PASS"), "{out}");
+    let budget = out
+        .lines()
+        .find(|l| l.starts_with("error budget over 4 insertions"))
+        .unwrap_or_else(|| panic!("no budget line:\n{out}"));
+    let breathing: f64 = budget
+        .split("breathing ")
+        .nth(1)
+        .and_then(|s| s.split_whitespace().next())
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("no breathing part in `{budget}`"));
+    assert!(breathing > 0.05 && breathing <= 0.56, "{budget}");
+    let report = std::fs::read_to_string(rep.join("seed-1").join("report.md")).expect("report.md");
+    assert!(report.contains("Patient: breathing"), "{report}");
+    assert!(report.contains("breathing mm (share)"), "{report}");
+    let _ = std::fs::remove_dir_all(&dir);
+
+    for bad in ["--breathing-mm=-1", "--breathing-mm=nan", "--breathing-mm=11"] {
+        let o = Command::new(BIN)
+            .args(["simulate", "--registration", "perfect", "--no-log", "--no-report", bad])
+            .output()
+            .expect("run foramen simulate");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{bad} was accepted");
+        assert!(
+            err.contains("--breathing-mm") && err.contains("0–10 mm"),
+            "{bad}: {err}"
+        );
+    }
+}

@@ -311,7 +311,7 @@ impl World {
             .validate()
             .map_err(|e| format!("{e:?}"))?;
         let n = sc.plan().targets.len();
-        let lines = (0..n).map(|t| sc.true_line(t)).collect();
+        let lines = (0..n).map(|t| sc.true_mean_line(t)).collect();
         let zones = sc
             .plan()
             .targets
@@ -1164,7 +1164,7 @@ impl CheckSink {
             coverage: Coverage::default(),
             period: sc.period(),
             latency: sc.scenario_config().tracker_latency_ns,
-            lines: (0..n).map(|t| sc.true_line(t)).collect(),
+            lines: (0..n).map(|t| sc.true_mean_line(t)).collect(),
             zones: sc
                 .plan()
                 .targets

@@ -17,10 +17,12 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
 
+mod breathing;
 mod devices;
 mod faults;
 mod or;
 
+pub use breathing::Breathing;
 pub use devices::SimDevices;
 pub use faults::{FaultRecord, FaultState, Faulty};
 pub use or::{ObjectError, Observations, OperatingRoom, OrSettings, RegistrationReport};
@@ -384,6 +386,10 @@ pub struct ScenarioConfig {
     /// for a new registration, as a person re-checks the views and re-shoots them. After that
     /// many rejections the hold is left to a person, which ends the run.
     pub reacquisitions: u8,
+    /// The patient's breathing: peak anterior–posterior displacement of the anatomy against
+    /// the patient reference marker (mm; half of it cranio-caudal; [`Breathing`]). 0, the
+    /// default (and `foramen simulate`'s): a still patient, as the paper assumes.
+    pub breathing_mm: f64,
 }
 
 impl Default for ScenarioConfig {
@@ -403,6 +409,7 @@ impl Default for ScenarioConfig {
             pace: None,
             calibration: None,
             reacquisitions: 1,
+            breathing_mm: 0.0,
         }
     }
 }
@@ -433,12 +440,15 @@ pub struct TargetOutcome {
 
 /// The tip error of one insertion split by its sources, measured in the world against ground
 /// truth when the insertion completed (nothing of it reaches the controller). With `P` the true
-/// target, `B` the target the controller believed (the plan's target through the registration
+/// target (where the anatomy is then), `B` the target the controller believed (the plan's target through the registration
 /// it held), `Ĉ` the tip the controller's calibration puts at the true device-marker pose (as a
-/// noise-free tracker would show it) and `T` the true tip, the three vectors (`SF`, mm)
+/// noise-free tracker would show it) and `T` the true tip, the four vectors (`SF`, mm)
 ///
-/// * registration `B − P`: the registered vs the true pose of the target's vertebra, at the
-///   target;
+/// * registration `B − P̄`: the registered vs the true pose of the target's vertebra, at the
+///   target, `P̄` the true target on the still anatomy (its mean position, what the images
+///   average over);
+/// * motion `P̄ − P`: where the breathing has the target when the insertion completes
+///   ([`Breathing`]; zero for a still patient);
 /// * calibration `T − Ĉ`: the controller's marker → tip calibration vs the true chain, at the tip;
 /// * control `Ĉ − B`: where the controller put its (noise-free) tip vs the target it believed;
 ///   it holds tracker noise, filtering and the closed loop's residual;
@@ -446,13 +456,15 @@ pub struct TargetOutcome {
 /// sum exactly to the tip error vector `T − P`.
 #[derive(Copy, Clone, Debug, PartialEq, Default)]
 pub struct ErrorBudget {
-    /// `B − P` (mm, `SF`).
+    /// `B − P̄` (mm, `SF`).
     pub registration: [f64; 3],
+    /// `P̄ − P` (mm, `SF`).
+    pub motion: [f64; 3],
     /// `T − Ĉ` (mm, `SF`).
     pub calibration: [f64; 3],
     /// `Ĉ − B` (mm, `SF`).
     pub control: [f64; 3],
-    /// Angle between the believed and the true planned line (deg).
+    /// Angle between the believed and the true planned line on the still anatomy (deg).
     pub registration_deg: f64,
     /// Angle between the needle axis the calibration implies and the true one (deg).
     pub calibration_deg: f64,
@@ -461,10 +473,10 @@ pub struct ErrorBudget {
 }
 
 impl ErrorBudget {
-    /// The tip error vector `T − P`: the sum of the three parts (mm, `SF`).
+    /// The tip error vector `T − P`: the sum of the four parts (mm, `SF`).
     #[must_use]
     pub fn total(&self) -> [f64; 3] {
-        [0, 1, 2].map(|k| self.registration[k] + self.calibration[k] + self.control[k])
+        [0, 1, 2].map(|k| self.registration[k] + self.motion[k] + self.calibration[k] + self.control[k])
     }
 }
 
@@ -501,6 +513,8 @@ pub struct RunOutcome {
     pub faults: Vec<FaultRecord>,
     /// What the scripted operator did (time, input).
     pub operator: Vec<(u64, Operator)>,
+    /// The patient's breathing in this run (truth).
+    pub breathing: Breathing,
 }
 
 /// A host-side input the loop will feed (the registration worker's answer, the operator's
@@ -705,6 +719,7 @@ impl Scenario {
             rb_from_tracker,
             rb_from_sf,
             sf_from_ct,
+            breathing: Breathing::draw(cfg.breathing_mm, cfg.seed),
             tracker_noise_mm: cfg.tracker_noise_mm,
             tracker_rot_noise_rad: cfg.tracker_rot_noise_rad,
             tracker_rate_hz: cfg.tracker_rate_hz,
@@ -744,14 +759,24 @@ impl Scenario {
         self.dev.true_tip_sf()
     }
 
-    /// The plan's line of target `t` in `SF` (truth).
+    /// The plan's line of target `t` in `SF` at time `at_ns` (truth: the anatomy where the
+    /// breathing has it then).
     #[must_use]
-    pub fn true_line(&self, t: usize) -> Line<PatientRef> {
+    pub fn true_line(&self, t: usize, at_ns: u64) -> Line<PatientRef> {
+        self.line_on(t, &self.true_sf_from_ct_of(t, at_ns))
+    }
+
+    /// The plan's line of target `t` in `SF` on the still anatomy (its mean position).
+    #[must_use]
+    pub fn true_mean_line(&self, t: usize) -> Line<PatientRef> {
+        self.line_on(t, &self.true_mean_sf_from_ct_of(t))
+    }
+
+    fn line_on(&self, t: usize, sf_from_ct: &Pose<PatientRef, Ct>) -> Line<PatientRef> {
         let l = &self.plan.targets[t].line;
-        let sf_from_ct = self.true_sf_from_ct_of(t);
         Line {
-            entry: sf_from_ct * l.entry,
-            target: sf_from_ct * l.target,
+            entry: *sf_from_ct * l.entry,
+            target: *sf_from_ct * l.target,
         }
     }
 
@@ -923,17 +948,17 @@ impl Scenario {
 
     /// The true line of the tissue the needle is in: the controller's active target (the
     /// simulated tissue lies along the planned lines).
-    fn update_active_line(&mut self) {
+    fn update_active_line(&mut self, now: u64) {
         self.dev.active_line = self
             .controller
             .active_geometry()
-            .map(|(t, _)| self.true_line(usize::from(t)));
+            .map(|(t, _)| self.true_line(usize::from(t), now));
     }
 
     /// The injector's reading now (force from the true depth along the active line; the
     /// simulated injector's physics, without its schedule or injected faults).
     pub fn injector_state(&mut self, now: u64) -> InjectorState {
-        self.update_active_line();
+        self.update_active_line(now);
         self.dev.reading(now)
     }
 
@@ -1095,7 +1120,7 @@ impl Scenario {
                 let phase = self.controller.phase().kind();
                 if let Some((t, g)) = self.controller.active_geometry() {
                     believed_line = Some((t, g.line));
-                    let line = self.true_line(usize::from(t));
+                    let line = self.true_line(usize::from(t), now);
                     let tip = self.true_tip_sf().origin();
                     let depth = line.depth_of(&tip);
                     let near_line = line.lateral_distance(&tip) < 5.0;
@@ -1197,7 +1222,7 @@ impl Scenario {
                 }
             }
             if injector_due == now {
-                self.update_active_line();
+                self.update_active_line(now);
                 match Injector::poll_state(&mut self.devices(), now) {
                     Ok(Some(s)) => self.feed(now, Input::Event(Event::Injector(s))),
                     Ok(None) => {}
@@ -1221,10 +1246,11 @@ impl Scenario {
                 .collect();
             if completed.len() > outcome_targets.len() {
                 let t = *completed.last().expect("non-empty");
-                let line = self.true_line(usize::from(t));
+                let line = self.true_line(usize::from(t), now);
+                let mean_line = self.true_mean_line(usize::from(t));
                 let tip = self.true_tip_sf();
                 let axis = tip.rotation() * Vector3::z();
-                let sf_from_ct = self.true_sf_from_ct_of(usize::from(t));
+                let sf_from_ct = self.true_sf_from_ct_of(usize::from(t), now);
                 let zone = self.plan.targets[usize::from(t)].zone.transformed(&sf_from_ct);
                 let believed = self
                     .controller
@@ -1232,7 +1258,7 @@ impl Scenario {
                     .filter(|(g, _)| *g == t)
                     .map(|(_, g)| g.line)
                     .or_else(|| believed_line.filter(|(g, _)| *g == t).map(|(_, l)| l));
-                let budget = self.error_budget(&line, believed.as_ref());
+                let budget = self.error_budget(&line, &mean_line, believed.as_ref());
                 let ct_from_sf = sf_from_ct.inverse();
                 let tip_ct = ct_from_sf * tip.origin();
                 let length = self.plan.targets[usize::from(t)].needle_length_mm;
@@ -1291,14 +1317,20 @@ impl Scenario {
             ),
             faults: self.faults.records.clone(),
             operator: operator_log,
+            breathing: self.dev.breathing,
         }
     }
 
     /// The tip error's sources now ([`ErrorBudget`]) for the true planned line `truth` and the
     /// line the controller believed (`None`: its geometry was gone, the registration part is
     /// then taken as zero and the control part holds it).
-    fn error_budget(&self, truth: &Line<PatientRef>, believed: Option<&Line<PatientRef>>) -> ErrorBudget {
-        let believed = believed.copied().unwrap_or(*truth);
+    fn error_budget(
+        &self,
+        truth: &Line<PatientRef>,
+        mean: &Line<PatientRef>,
+        believed: Option<&Line<PatientRef>>,
+    ) -> ErrorBudget {
+        let believed = believed.copied().unwrap_or(*mean);
         let tip = self.true_tip_sf();
         let sf_from_marker =
             self.dev.rb_from_sf.inverse() * self.dev.true_kin.forward(&self.dev.q) * self.dev.flange_from_marker;
@@ -1310,15 +1342,22 @@ impl Scenario {
             let d = a.coords.coords - b.coords.coords;
             [d.x, d.y, d.z]
         };
-        let (p, b, c, t) = (truth.target, believed.target, cal_tip.origin(), tip.origin());
+        let (p, m, b, c, t) = (
+            truth.target,
+            mean.target,
+            believed.target,
+            cal_tip.origin(),
+            tip.origin(),
+        );
         let axis_true = tip.rotation() * Vector3::z();
         let axis_cal = cal_tip.rotation() * Vector3::z();
-        let (dir_true, dir_believed) = (truth.direction().u.into_inner(), believed.direction().u.into_inner());
+        let (dir_mean, dir_believed) = (mean.direction().u.into_inner(), believed.direction().u.into_inner());
         ErrorBudget {
-            registration: v(&b, &p),
+            registration: v(&b, &m),
+            motion: v(&m, &p),
             calibration: v(&t, &c),
             control: v(&c, &b),
-            registration_deg: dir_believed.angle(&dir_true).to_degrees(),
+            registration_deg: dir_believed.angle(&dir_mean).to_degrees(),
             calibration_deg: axis_true.angle(&axis_cal).to_degrees(),
             control_deg: axis_cal.angle(&dir_believed).to_degrees(),
         }

@@ -1,6 +1,6 @@
-//! The achieved needles and the error budget of `RunOutcome` (issue 7, items 5 and 7): the three
-//! parts sum to the tip error, a calibration error shows up as the calibration part, and the
-//! achieved points in the CT frame reproduce the true tip error.
+//! The achieved needles and the error budget of `RunOutcome` (issue 7, items 5 and 7): the four
+//! parts sum to the tip error, a calibration error shows up as the calibration part, breathing
+//! as the breathing part, and the achieved points in the CT frame reproduce the true tip error.
 
 use foramen_controller::PhaseKind;
 use foramen_geometry::{DeviceMarker, NeedleTip, Pose};
@@ -36,6 +36,7 @@ fn budget_parts_sum_to_the_tip_error_and_the_achieved_points_reproduce_it() {
         // A perfect registration and the exact calibration: the control part is all of it.
         assert!(norm(b.registration) < 1e-9, "{b:?}");
         assert!(norm(b.calibration) < 1e-9, "{b:?}");
+        assert!(norm(b.motion) < 1e-9, "a still patient: {b:?}");
         let plan = &s.plan().targets[usize::from(t.target)];
         let target = plan.line.target.to_array();
         assert!((dist(t.tip_ct, target) - t.tip_error_mm).abs() < 1e-9);
@@ -73,4 +74,34 @@ fn a_calibration_error_is_booked_as_calibration() {
         assert!(t.tip_error_mm > 1.2 && t.tip_error_mm < 1.8, "{t:?}");
         assert!((norm(b.total()) - t.tip_error_mm).abs() < 1e-9);
     }
+}
+
+#[test]
+fn breathing_is_booked_as_breathing() {
+    // A perfect registration (the still anatomy's pose) and the exact calibration: what the
+    // breathing moved the target by when the insertion completed is the breathing part, within
+    // the model's peak displacement (1 mm anterior–posterior, 0.5 mm cranio-caudal).
+    let mut s = Scenario::new(ScenarioConfig {
+        seed: 4,
+        breathing_mm: 1.0,
+        ..ScenarioConfig::default()
+    });
+    let o = s.run();
+    assert_eq!(o.final_phase, PhaseKind::Done);
+    assert_eq!(o.targets.len(), s.plan().targets.len());
+    assert!(o.breathing.moves());
+    let peak = (1.0f64 + 0.25).sqrt();
+    let mut moved = 0.0f64;
+    for t in &o.targets {
+        let b = &t.budget;
+        assert!((norm(b.total()) - t.tip_error_mm).abs() < 1e-9, "{b:?} {t:?}");
+        assert!(norm(b.registration) < 1e-9, "{b:?}");
+        assert!(norm(b.calibration) < 1e-9, "{b:?}");
+        assert!(norm(b.motion) <= peak + 1e-9, "{b:?}");
+        moved = moved.max(norm(b.motion));
+        // The breathing part is the whole difference to the still patient's tip error less
+        // the loop's own residual.
+        assert!(t.tip_error_mm <= norm(b.motion) + norm(b.control) + 1e-9, "{t:?}");
+    }
+    assert!(moved > 0.1, "the targets moved {moved} mm at most");
 }

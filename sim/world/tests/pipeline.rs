@@ -220,7 +220,11 @@ mod no_leak {
         let mut a = scenario(1);
         let mut b = scenario(2);
         // The truths differ…
-        assert_ne!(a.true_line(0), b.true_line(0), "the two worlds must differ in truth");
+        assert_ne!(
+            a.true_mean_line(0),
+            b.true_mean_line(0),
+            "the two worlds must differ in truth"
+        );
         assert_ne!(a.true_tip_sf(), b.true_tip_sf());
         // …the observations are the same.
         let obs = observations(&a, 100.0);

@@ -15,6 +15,7 @@ use rand::rngs::StdRng;
 use rand_distr::{Distribution, Normal};
 
 use super::OperatingRoom;
+use super::breathing::Breathing;
 
 const MS: u64 = 1_000_000;
 
@@ -44,7 +45,10 @@ pub struct SimDevices {
     pub(crate) marker_from_device: Pose<DeviceMarker, foramen_geometry::Device>,
     pub(crate) rb_from_tracker: Pose<RobotBase, TrackerFrame>,
     pub(crate) rb_from_sf: Pose<RobotBase, PatientRef>,
+    /// `T^SF_CT` of the still anatomy (its mean position; breathing moves it about this).
     pub(crate) sf_from_ct: Pose<PatientRef, Ct>,
+    /// The patient's breathing (the anatomy against `SF`).
+    pub(crate) breathing: Breathing,
     tracker_noise_mm: f64,
     tracker_rot_noise_rad: f64,
     tracker_period: u64,
@@ -80,6 +84,7 @@ pub(crate) struct DeviceSetup {
     pub rb_from_tracker: Pose<RobotBase, TrackerFrame>,
     pub rb_from_sf: Pose<RobotBase, PatientRef>,
     pub sf_from_ct: Pose<PatientRef, Ct>,
+    pub breathing: Breathing,
     pub tracker_noise_mm: f64,
     pub tracker_rot_noise_rad: f64,
     pub tracker_rate_hz: f64,
@@ -103,6 +108,7 @@ impl SimDevices {
             rb_from_tracker: s.rb_from_tracker,
             rb_from_sf: s.rb_from_sf,
             sf_from_ct: s.sf_from_ct,
+            breathing: s.breathing,
             tracker_noise_mm: s.tracker_noise_mm,
             tracker_rot_noise_rad: s.tracker_rot_noise_rad,
             tracker_period: (1e9 / s.tracker_rate_hz) as u64,
@@ -119,6 +125,12 @@ impl SimDevices {
             render: s.render,
             or: None,
         }
+    }
+
+    /// `T^SF_CT` of the anatomy at `t_ns` (the still anatomy displaced by the breathing).
+    #[must_use]
+    pub fn sf_from_ct_at(&self, t_ns: u64) -> Pose<PatientRef, Ct> {
+        self.sf_from_ct * self.breathing.pose(t_ns)
     }
 
     /// The true tip pose in the patient reference frame.
@@ -346,7 +358,7 @@ impl Carm for SimDevices {
             kind: request.kind,
         };
         let (pixels, geometry) = if self.render {
-            match self.or_acquire(self.image_id, request.kind) {
+            match self.or_acquire(now, self.image_id, request.kind) {
                 Some((img, g)) => (Some(img), Some(g)),
                 None => (None, None),
             }

@@ -126,7 +126,7 @@ pub struct OperatingRoom {
     deformation: Vec<Pose<Ct, Ct>>,
     true_rb_from_ct: Pose<RobotBase, Ct>,
     view: usize,
-    anatomy_li: Vec<Option<Image>>,
+    anatomy_li: Vec<Option<(Vector3<f64>, Image)>>,
     /// The images and readings of the current acquisition.
     pub observations: Observations,
     noise_seed: u64,
@@ -314,15 +314,24 @@ impl Scenario {
         Ok(s)
     }
 
-    /// `T^SF_CT` of target `t`'s vertebra (truth: the placement and, in the simulated OR, the
-    /// vertebra's deformation).
-    pub(super) fn true_sf_from_ct_of(&self, t: usize) -> Pose<PatientRef, Ct> {
+    /// `T^SF_CT` of target `t`'s vertebra at `at_ns` (truth: the placement, the breathing and,
+    /// in the simulated OR, the vertebra's deformation).
+    pub(super) fn true_sf_from_ct_of(&self, t: usize, at_ns: u64) -> Pose<PatientRef, Ct> {
+        self.vertebra_on(t, self.dev.sf_from_ct_at(at_ns))
+    }
+
+    /// `T^SF_CT` of target `t`'s vertebra on the still anatomy (its mean position).
+    pub(super) fn true_mean_sf_from_ct_of(&self, t: usize) -> Pose<PatientRef, Ct> {
+        self.vertebra_on(t, self.dev.sf_from_ct)
+    }
+
+    fn vertebra_on(&self, t: usize, sf_from_ct: Pose<PatientRef, Ct>) -> Pose<PatientRef, Ct> {
         match &self.dev.or {
             Some(or) => {
                 let m = usize::from(self.plan.targets[t].vertebra);
-                self.dev.sf_from_ct * or.deformation.get(m).copied().unwrap_or_else(Pose::identity)
+                sf_from_ct * or.deformation.get(m).copied().unwrap_or_else(Pose::identity)
             }
-            None => self.dev.sf_from_ct,
+            None => sf_from_ct,
         }
     }
 
@@ -355,11 +364,13 @@ impl SimDevices {
         }
     }
 
-    /// The C-arm takes an image in its current (true) pose: the anatomy, and the injector at
-    /// the robot's true pose for a device image. Records it with the joint readings, and returns
+    /// The C-arm takes an image in its current (true) pose at `now`: the anatomy where the
+    /// breathing has it then, and the injector at the robot's true pose for a device image. Records it with the joint readings, and returns
     /// it with the detector's geometry.
-    pub(super) fn or_acquire(&mut self, image_id: u32, kind: ImageKind) -> Option<(Image, CarmGeometry)> {
+    pub(super) fn or_acquire(&mut self, now: u64, image_id: u32, kind: ImageKind) -> Option<(Image, CarmGeometry)> {
         let q = self.q;
+        let breath = self.breathing.offset_ct(now);
+        let breathing = self.breathing.pose(now);
         let flange_from_device = self.true_flange_from_device();
         let rb_from_flange = self.true_kin.forward(&q);
         let or = self.or.as_mut()?;
@@ -371,11 +382,14 @@ impl SimDevices {
             .get(k)
             .copied()
             .unwrap_or_else(Pose::identity_between);
-        let carm_from_ct = or.poses.true_carm_from_rb * or.true_rb_from_ct;
+        // The anatomy where the breathing has it at the exposure.
+        let carm_from_ct = or.poses.true_carm_from_rb * or.true_rb_from_ct * breathing;
         if or.anatomy_li.len() <= k {
             or.anatomy_li.resize(k + 1, None);
         }
-        if or.anatomy_li[k].is_none() {
+        // The view's anatomy is rendered once while it stays put (a still patient), again for
+        // every image of a breathing one.
+        if or.anatomy_li[k].as_ref().is_none_or(|(at, _)| *at != breath) {
             let a = &or.assets.anatomy;
             let mut objects = vec![DrrObject::prepared(&a.prepared_background, carm_from_ct).in_view(&view)];
             for (v, d) in a.prepared.iter().zip(&or.deformation) {
@@ -385,9 +399,9 @@ impl SimDevices {
                 geometry: &g,
                 objects: &objects,
             }];
-            or.anatomy_li[k] = render_batch(&req, &DrrSettings::default()).pop();
+            or.anatomy_li[k] = render_batch(&req, &DrrSettings::default()).pop().map(|li| (breath, li));
         }
-        let mut li = or.anatomy_li[k].clone()?;
+        let mut li = or.anatomy_li[k].as_ref()?.1.clone();
         if let ImageKind::Device { .. } = kind {
             let carm_from_device: Pose<Carm, Device> = or.poses.true_carm_from_rb * rb_from_flange * flange_from_device;
             let objects = [DrrObject::prepared(&or.assets.device_prepared, carm_from_device).in_view(&view)];
@@ -565,7 +579,8 @@ impl Scenario {
         }
     }
 
-    /// The pipeline's output against ground truth.
+    /// The pipeline's output against ground truth: the anatomy's still (mean) pose, about which
+    /// the breathing moved it while the images were taken.
     fn score(&self, request_id: u32, out: &crate::pipeline::PipelineOutput) -> RegistrationReport {
         let Some(or) = self.dev.or.as_ref() else {
             return RegistrationReport {
