@@ -206,6 +206,11 @@ struct SimulateArgs {
     /// what 0.5 mm does to the registration, whose views then see the spine at different phases).
     #[arg(long, default_value_t = 0.0)]
     breathing_mm: f64,
+    /// The needle's deflection in tissue: how far its tip leaves the straight line at 60 mm
+    /// inserted (mm; quadratic in depth, towards a bevel drawn per target from the seed; 0, the
+    /// default: a straight needle).
+    #[arg(long, default_value_t = 0.0)]
+    deflection_mm: f64,
     /// Standard deviation of the simulated robot's DH length errors (mm).
     #[arg(long, default_value_t = 1.0)]
     dh_error_mm: f64,
@@ -555,6 +560,7 @@ fn scenario_config(args: &SimulateArgs, seed: u64) -> ScenarioConfig {
         dh_error_mm: args.dh_error_mm,
         dh_error_rad: args.dh_error_rad,
         breathing_mm: args.breathing_mm,
+        deflection_mm: args.deflection_mm,
         pace: args.pace,
         ..ScenarioConfig::default()
     };
@@ -577,6 +583,13 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
         eprintln!(
             "error: --breathing-mm {}: the breathing amplitude must be 0–10 mm",
             args.breathing_mm
+        );
+        return ExitCode::FAILURE;
+    }
+    if !(args.deflection_mm.is_finite() && (0.0..=10.0).contains(&args.deflection_mm)) {
+        eprintln!(
+            "error: --deflection-mm {}: the needle's deflection at 60 mm must be 0–10 mm",
+            args.deflection_mm
         );
         return ExitCode::FAILURE;
     }

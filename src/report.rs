@@ -14,7 +14,7 @@
 //!   ([`plan_file_of`]; it has no CT, so its `ct` names none). Both are written as `plan.json`,
 //!   so that `foramen evaluate DIR/plan.json --achieved DIR/achieved.json` reproduces the table.
 //! * **Error budget.** Per target the world's split of the tip error vector into registration,
-//!   calibration and control ([`foramen_sim::ErrorBudget`]): their lengths, and their signed
+//!   breathing, calibration, deflection and control ([`foramen_sim::ErrorBudget`]): their lengths, and their signed
 //!   shares along the tip error (which add up to it).
 //! * **Pictures.** `projection-ap.png` and `projection-lateral.png`: parallel projections of the
 //!   CT (a line integral of its HU above 100, i.e. of bone, with `--registration pipeline`; a 10 mm
@@ -299,7 +299,7 @@ fn evaluation_table(ev: &Evaluation) -> Table {
     }
 }
 
-/// The error-budget table: lengths of the four parts and their signed shares along the tip
+/// The error-budget table: lengths of the five parts and their signed shares along the tip
 /// error (which add up to it).
 fn budget_table(r: &RunReport<'_>) -> Table {
     let rows = r
@@ -322,6 +322,7 @@ fn budget_table(r: &RunReport<'_>) -> Table {
                 format!("{:.3} ({:+.3})", norm(b.registration), share(b.registration)),
                 format!("{:.3} ({:+.3})", norm(b.motion), share(b.motion)),
                 format!("{:.3} ({:+.3})", norm(b.calibration), share(b.calibration)),
+                format!("{:.3} ({:+.3})", norm(b.deflection), share(b.deflection)),
                 format!("{:.3} ({:+.3})", norm(b.control), share(b.control)),
                 format!(
                     "{:.3} / {:.3} / {:.3}",
@@ -337,6 +338,7 @@ fn budget_table(r: &RunReport<'_>) -> Table {
             "registration mm (share)",
             "breathing mm (share)",
             "calibration mm (share)",
+            "deflection mm (share)",
             "control mm (share)",
             "angles reg / cal / ctrl (°)",
         ],
@@ -368,6 +370,14 @@ fn sections(r: &RunReport<'_>, pictures: &[(String, String)], overlays: &[(Strin
         )
     } else {
         "Patient: still (no breathing motion).".into()
+    });
+    s.text.push(if o.deflection.bends() {
+        format!(
+            "Needle: bends in tissue, {:.2} mm off its straight line at 60 mm inserted (quadratic in depth, towards its bevel).",
+            o.deflection.at_60mm
+        )
+    } else {
+        "Needle: straight (no deflection).".into()
     });
     s.text.push(format!(
         "Calibration: {}",
@@ -405,7 +415,7 @@ fn sections(r: &RunReport<'_>, pictures: &[(String, String)], overlays: &[(Strin
 
     let mut s = section("Error budget");
     s.text.push(
-        "Per target, the tip error vector split by its source (measured in the simulator against its truth, never given to the controller): registration = the believed minus the true target on the still anatomy (registered vs true vertebra pose at its mean position, at the target); breathing = that target minus where the breathing has it when the insertion completes; calibration = the true tip minus the tip the controller's calibration puts at the true marker pose (at the tip); control = that tip minus the believed target (tracker noise, filtering, the closed loop). Lengths in mm, in brackets the signed share along the tip error (the shares add up to it); angles: believed vs true line, calibrated vs true needle axis, calibrated axis vs believed line."
+        "Per target, the tip error vector split by its source (measured in the simulator against its truth, never given to the controller): registration = the believed minus the true target on the still anatomy (registered vs true vertebra pose at its mean position, at the target); breathing = that target minus where the breathing has it when the insertion completes; calibration = the true rigid tip (the shaft's straight end, where the robot holds it) minus the tip the controller's calibration puts at the true marker pose (at the tip); deflection = the needle's true tip minus its rigid tip (how far it bent in tissue); control = that tip minus the believed target (tracker noise, filtering, the closed loop). Lengths in mm, in brackets the signed share along the tip error (the shares add up to it); angles: believed vs true line, calibrated vs true needle axis, calibrated axis vs believed line."
             .into(),
     );
     if !o.targets.is_empty() {
@@ -963,8 +973,8 @@ pub struct RunsSummary {
     /// Tips inside their zones.
     pub inside: usize,
     /// Every completed insertion's error budget: lengths of registration, breathing,
-    /// calibration and control (mm).
-    pub budget_mm: Vec<[f64; 4]>,
+    /// calibration, deflection and control (mm).
+    pub budget_mm: Vec<[f64; 5]>,
     /// Registrations the controller rejected (H1 holds), over all procedures.
     pub rejected: usize,
     /// Procedures with at least one rejected registration.
@@ -989,6 +999,7 @@ impl RunsSummary {
                 norm(t.budget.registration),
                 norm(t.budget.motion),
                 norm(t.budget.calibration),
+                norm(t.budget.deflection),
                 norm(t.budget.control),
             ]
         }));
@@ -1098,11 +1109,11 @@ impl RunsSummary {
         s.push_str(&t.md());
         if !self.budget_mm.is_empty() {
             let n = self.budget_mm.len() as f64;
-            let m = [0, 1, 2, 3].map(|k| self.budget_mm.iter().map(|b| b[k]).sum::<f64>() / n);
-            let mx = [0, 1, 2, 3].map(|k| self.budget_mm.iter().map(|b| b[k]).fold(0.0, f64::max));
+            let m = [0, 1, 2, 3, 4].map(|k| self.budget_mm.iter().map(|b| b[k]).sum::<f64>() / n);
+            let mx = [0, 1, 2, 3, 4].map(|k| self.budget_mm.iter().map(|b| b[k]).fold(0.0, f64::max));
             let _ = write!(
                 s,
-                "\nerror budget over {} insertions, mean (max) length: registration {:.3} ({:.3}) mm, breathing {:.3} ({:.3}) mm, calibration {:.3} ({:.3}) mm, control {:.3} ({:.3}) mm\n",
+                "\nerror budget over {} insertions, mean (max) length: registration {:.3} ({:.3}) mm, breathing {:.3} ({:.3}) mm, calibration {:.3} ({:.3}) mm, deflection {:.3} ({:.3}) mm, control {:.3} ({:.3}) mm\n",
                 self.budget_mm.len(),
                 m[0],
                 mx[0],
@@ -1111,7 +1122,9 @@ impl RunsSummary {
                 m[2],
                 mx[2],
                 m[3],
-                mx[3]
+                mx[3],
+                m[4],
+                mx[4]
             );
         }
         let _ = writeln!(

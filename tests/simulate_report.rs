@@ -96,9 +96,10 @@ fn three_seeded_procedures_meet_the_targets_and_their_reports_reproduce() {
 }
 
 #[test]
-fn a_breathing_patient_is_reported_and_booked_and_a_bad_amplitude_is_refused() {
-    // Two procedures with 0.5 mm of breathing (perfect registration of the still anatomy):
-    // the report says the patient breathes, the budget books it, the targets still hold.
+fn a_breathing_patient_and_a_bending_needle_are_reported_and_booked_and_bad_values_refused() {
+    // Two procedures with 0.5 mm of breathing (perfect registration of the still anatomy) and
+    // needles bending 0.5 mm at 60 mm: the report says so, the budget books both, the targets
+    // still hold.
     let dir = std::env::temp_dir().join(format!("foramen-simulate-breathing-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
@@ -111,6 +112,8 @@ fn a_breathing_patient_is_reported_and_booked_and_a_bad_amplitude_is_refused() {
             "--runs",
             "2",
             "--breathing-mm",
+            "0.5",
+            "--deflection-mm",
             "0.5",
             "--no-log",
             "--report",
@@ -132,21 +135,33 @@ fn a_breathing_patient_is_reported_and_booked_and_a_bad_amplitude_is_refused() {
         .and_then(|s| s.parse().ok())
         .unwrap_or_else(|| panic!("no breathing part in `{budget}`"));
     assert!(breathing > 0.05 && breathing <= 0.56, "{budget}");
+    let deflection: f64 = budget
+        .split("deflection ")
+        .nth(1)
+        .and_then(|s| s.split_whitespace().next())
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("no deflection part in `{budget}`"));
+    assert!(deflection > 0.3 && deflection < 0.8, "{budget}");
     let report = std::fs::read_to_string(rep.join("seed-1").join("report.md")).expect("report.md");
     assert!(report.contains("Patient: breathing"), "{report}");
     assert!(report.contains("breathing mm (share)"), "{report}");
+    assert!(report.contains("Needle: bends in tissue, 0.50 mm"), "{report}");
+    assert!(report.contains("deflection mm (share)"), "{report}");
     let _ = std::fs::remove_dir_all(&dir);
 
-    for bad in ["--breathing-mm=-1", "--breathing-mm=nan", "--breathing-mm=11"] {
+    for (bad, flag) in [
+        ("--breathing-mm=-1", "--breathing-mm"),
+        ("--breathing-mm=nan", "--breathing-mm"),
+        ("--breathing-mm=11", "--breathing-mm"),
+        ("--deflection-mm=-0.1", "--deflection-mm"),
+        ("--deflection-mm=inf", "--deflection-mm"),
+    ] {
         let o = Command::new(BIN)
             .args(["simulate", "--registration", "perfect", "--no-log", "--no-report", bad])
             .output()
             .expect("run foramen simulate");
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(!o.status.success(), "{bad} was accepted");
-        assert!(
-            err.contains("--breathing-mm") && err.contains("0–10 mm"),
-            "{bad}: {err}"
-        );
+        assert!(err.contains(flag) && err.contains("0–10 mm"), "{bad}: {err}");
     }
 }

@@ -20,11 +20,13 @@ use rand_distr::{Distribution, Normal};
 mod breathing;
 mod devices;
 mod faults;
+mod needle;
 mod or;
 
 pub use breathing::Breathing;
 pub use devices::SimDevices;
 pub use faults::{FaultRecord, FaultState, Faulty};
+pub use needle::NeedleDeflection;
 pub use or::{ObjectError, Observations, OperatingRoom, OrSettings, RegistrationReport};
 
 const MS: u64 = 1_000_000;
@@ -390,6 +392,9 @@ pub struct ScenarioConfig {
     /// the patient reference marker (mm; half of it cranio-caudal; [`Breathing`]). 0, the
     /// default (and `foramen simulate`'s): a still patient, as the paper assumes.
     pub breathing_mm: f64,
+    /// The needle's lateral tip deflection at 60 mm inserted (mm; [`NeedleDeflection`]). 0,
+    /// the default (and `foramen simulate`'s): a straight needle.
+    pub deflection_mm: f64,
 }
 
 impl Default for ScenarioConfig {
@@ -410,6 +415,7 @@ impl Default for ScenarioConfig {
             calibration: None,
             reacquisitions: 1,
             breathing_mm: 0.0,
+            deflection_mm: 0.0,
         }
     }
 }
@@ -442,14 +448,17 @@ pub struct TargetOutcome {
 /// truth when the insertion completed (nothing of it reaches the controller). With `P` the true
 /// target (where the anatomy is then), `B` the target the controller believed (the plan's target through the registration
 /// it held), `Ĉ` the tip the controller's calibration puts at the true device-marker pose (as a
-/// noise-free tracker would show it) and `T` the true tip, the four vectors (`SF`, mm)
+/// noise-free tracker would show it) and `T` the true (needle's) tip, the five vectors (`SF`, mm)
 ///
 /// * registration `B − P̄`: the registered vs the true pose of the target's vertebra, at the
 ///   target, `P̄` the true target on the still anatomy (its mean position, what the images
 ///   average over);
 /// * motion `P̄ − P`: where the breathing has the target when the insertion completes
 ///   ([`Breathing`]; zero for a still patient);
-/// * calibration `T − Ĉ`: the controller's marker → tip calibration vs the true chain, at the tip;
+/// * calibration `R − Ĉ`: the controller's marker → tip calibration vs the true chain, at the
+///   tip, `R` the rigid tip (the shaft's straight end, where the robot holds it);
+/// * deflection `T − R`: how far the needle bent ([`NeedleDeflection`]; zero for a straight
+///   needle);
 /// * control `Ĉ − B`: where the controller put its (noise-free) tip vs the target it believed;
 ///   it holds tracker noise, filtering and the closed loop's residual;
 ///
@@ -460,8 +469,10 @@ pub struct ErrorBudget {
     pub registration: [f64; 3],
     /// `P̄ − P` (mm, `SF`).
     pub motion: [f64; 3],
-    /// `T − Ĉ` (mm, `SF`).
+    /// `R − Ĉ` (mm, `SF`).
     pub calibration: [f64; 3],
+    /// `T − R` (mm, `SF`).
+    pub deflection: [f64; 3],
     /// `Ĉ − B` (mm, `SF`).
     pub control: [f64; 3],
     /// Angle between the believed and the true planned line on the still anatomy (deg).
@@ -473,10 +484,11 @@ pub struct ErrorBudget {
 }
 
 impl ErrorBudget {
-    /// The tip error vector `T − P`: the sum of the four parts (mm, `SF`).
+    /// The tip error vector `T − P`: the sum of the five parts (mm, `SF`).
     #[must_use]
     pub fn total(&self) -> [f64; 3] {
-        [0, 1, 2].map(|k| self.registration[k] + self.motion[k] + self.calibration[k] + self.control[k])
+        [0, 1, 2]
+            .map(|k| self.registration[k] + self.motion[k] + self.calibration[k] + self.deflection[k] + self.control[k])
     }
 }
 
@@ -515,6 +527,8 @@ pub struct RunOutcome {
     pub operator: Vec<(u64, Operator)>,
     /// The patient's breathing in this run (truth).
     pub breathing: Breathing,
+    /// The needles' deflection in this run (truth).
+    pub deflection: NeedleDeflection,
 }
 
 /// A host-side input the loop will feed (the registration worker's answer, the operator's
@@ -821,6 +835,11 @@ impl Scenario {
             );
         }
         self.inputs.push((now, input));
+    }
+
+    /// The needles' deflection of this run.
+    fn deflection(&self) -> NeedleDeflection {
+        NeedleDeflection::new(self.cfg.deflection_mm, self.cfg.seed)
     }
 
     /// Carries out one command through the device traits (the registration request goes to
@@ -1248,8 +1267,11 @@ impl Scenario {
                 let t = *completed.last().expect("non-empty");
                 let line = self.true_line(usize::from(t), now);
                 let mean_line = self.true_mean_line(usize::from(t));
-                let tip = self.true_tip_sf();
-                let axis = tip.rotation() * Vector3::z();
+                // The shaft's end where the robot holds it, and the tip where the needle bent to.
+                let rigid = self.true_tip_sf();
+                let axis = rigid.rotation() * Vector3::z();
+                let bend = self.deflection().offset(&rigid, line.depth_of(&rigid.origin()), t);
+                let tip = Point::<PatientRef>::from(rigid.origin().coords + bend);
                 let sf_from_ct = self.true_sf_from_ct_of(usize::from(t), now);
                 let zone = self.plan.targets[usize::from(t)].zone.transformed(&sf_from_ct);
                 let believed = self
@@ -1258,17 +1280,17 @@ impl Scenario {
                     .filter(|(g, _)| *g == t)
                     .map(|(_, g)| g.line)
                     .or_else(|| believed_line.filter(|(g, _)| *g == t).map(|(_, l)| l));
-                let budget = self.error_budget(&line, &mean_line, believed.as_ref());
+                let budget = self.error_budget(&line, &mean_line, believed.as_ref(), &tip);
                 let ct_from_sf = sf_from_ct.inverse();
-                let tip_ct = ct_from_sf * tip.origin();
+                let tip_ct = ct_from_sf * tip;
                 let length = self.plan.targets[usize::from(t)].needle_length_mm;
-                let base_ct = ct_from_sf * Point::<PatientRef>::from(tip.origin().coords - axis * length);
+                let base_ct = ct_from_sf * Point::<PatientRef>::from(rigid.origin().coords - axis * length);
                 outcome_targets.push(TargetOutcome {
                     target: t,
-                    tip_error_mm: tip.origin().distance(&line.target),
+                    tip_error_mm: tip.distance(&line.target),
                     axis_error_deg: axis.angle(&line.direction().u).to_degrees(),
                     max_lateral_mm: max_lateral,
-                    in_zone: zone.signed_depth(&tip.origin()) <= 0.0,
+                    in_zone: zone.signed_depth(&tip) <= 0.0,
                     tip_ct: tip_ct.to_array(),
                     base_ct: base_ct.to_array(),
                     budget,
@@ -1318,6 +1340,7 @@ impl Scenario {
             faults: self.faults.records.clone(),
             operator: operator_log,
             breathing: self.dev.breathing,
+            deflection: self.deflection(),
         }
     }
 
@@ -1329,6 +1352,7 @@ impl Scenario {
         truth: &Line<PatientRef>,
         mean: &Line<PatientRef>,
         believed: Option<&Line<PatientRef>>,
+        needle_tip: &Point<PatientRef>,
     ) -> ErrorBudget {
         let believed = believed.copied().unwrap_or(*mean);
         let tip = self.true_tip_sf();
@@ -1342,12 +1366,13 @@ impl Scenario {
             let d = a.coords.coords - b.coords.coords;
             [d.x, d.y, d.z]
         };
-        let (p, m, b, c, t) = (
+        let (p, m, b, c, r, t) = (
             truth.target,
             mean.target,
             believed.target,
             cal_tip.origin(),
             tip.origin(),
+            *needle_tip,
         );
         let axis_true = tip.rotation() * Vector3::z();
         let axis_cal = cal_tip.rotation() * Vector3::z();
@@ -1355,7 +1380,8 @@ impl Scenario {
         ErrorBudget {
             registration: v(&b, &m),
             motion: v(&m, &p),
-            calibration: v(&t, &c),
+            calibration: v(&r, &c),
+            deflection: v(&t, &r),
             control: v(&c, &b),
             registration_deg: dir_believed.angle(&dir_mean).to_degrees(),
             calibration_deg: axis_true.angle(&axis_cal).to_degrees(),

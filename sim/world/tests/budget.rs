@@ -1,6 +1,7 @@
-//! The achieved needles and the error budget of `RunOutcome` (issue 7, items 5 and 7): the four
+//! The achieved needles and the error budget of `RunOutcome` (issue 7, items 5 and 7): the five
 //! parts sum to the tip error, a calibration error shows up as the calibration part, breathing
-//! as the breathing part, and the achieved points in the CT frame reproduce the true tip error.
+//! as the breathing part, a bending needle as the deflection part, and the achieved points in
+//! the CT frame reproduce the true tip error.
 
 use foramen_controller::PhaseKind;
 use foramen_geometry::{DeviceMarker, NeedleTip, Pose};
@@ -37,6 +38,7 @@ fn budget_parts_sum_to_the_tip_error_and_the_achieved_points_reproduce_it() {
         assert!(norm(b.registration) < 1e-9, "{b:?}");
         assert!(norm(b.calibration) < 1e-9, "{b:?}");
         assert!(norm(b.motion) < 1e-9, "a still patient: {b:?}");
+        assert!(norm(b.deflection) < 1e-9, "a straight needle: {b:?}");
         let plan = &s.plan().targets[usize::from(t.target)];
         let target = plan.line.target.to_array();
         assert!((dist(t.tip_ct, target) - t.tip_error_mm).abs() < 1e-9);
@@ -104,4 +106,36 @@ fn breathing_is_booked_as_breathing() {
         assert!(t.tip_error_mm <= norm(b.motion) + norm(b.control) + 1e-9, "{t:?}");
     }
     assert!(moved > 0.1, "the targets moved {moved} mm at most");
+}
+
+#[test]
+fn a_bending_needle_is_booked_as_deflection() {
+    // 0.8 mm at 60 mm inserted: the tip leaves the shaft's line by 0.8 (L/60)² mm at right
+    // angles to it, and the tip error holds it.
+    let mut s = Scenario::new(ScenarioConfig {
+        seed: 4,
+        deflection_mm: 0.8,
+        ..ScenarioConfig::default()
+    });
+    let o = s.run();
+    assert_eq!(o.final_phase, PhaseKind::Done);
+    assert_eq!(o.targets.len(), s.plan().targets.len());
+    assert!(o.deflection.bends());
+    for t in &o.targets {
+        let b = &t.budget;
+        assert!((norm(b.total()) - t.tip_error_mm).abs() < 1e-9, "{b:?} {t:?}");
+        assert!(norm(b.registration) < 1e-9 && norm(b.motion) < 1e-9 && norm(b.calibration) < 1e-9);
+        let plan = &s.plan().targets[usize::from(t.target)];
+        let depth = dist(plan.line.entry.to_array(), plan.line.target.to_array());
+        let expected = 0.8 * (depth / 60.0) * (depth / 60.0);
+        // The rigid tip ends within the loop's residual of the target, so the inserted length
+        // is the line's length to within it.
+        assert!(
+            (norm(b.deflection) - expected).abs() < 0.05 * expected,
+            "{b:?}, expected {expected}"
+        );
+        assert!(t.tip_error_mm >= norm(b.deflection) - norm(b.control) - 1e-9, "{t:?}");
+        // The achieved tip in the CT frame is the bent tip.
+        assert!((dist(t.tip_ct, plan.line.target.to_array()) - t.tip_error_mm).abs() < 1e-9);
+    }
 }
