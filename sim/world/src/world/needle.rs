@@ -10,8 +10,10 @@
 //! `L` the inserted length (the rigid tip's depth past the planned skin entry, mm), `δ₆₀` the
 //! deflection at 60 mm ([`crate::ScenarioConfig::deflection_mm`]) and the bevel's direction, at
 //! right angles to the needle's axis, drawn per target (each target gets a new needle) from
-//! the run's seed on a stream of its own. The orientation error stays the shaft's (hub to rigid
-//! tip: what a post-operative CT of a slightly curved needle shows as its axis).
+//! the run's seed on a stream of its own. The achieved needle the post-operative evaluation
+//! scores runs from the hub (on the shaft's line) to the bent tip, so its orientation error
+//! tilts by about `δ / needle length` (0.32° for 0.5 mm on a 90 mm needle); the world's own
+//! [`crate::TargetOutcome::axis_error_deg`] stays the shaft's.
 //!
 //! Simplifications: the curvature does not depend on the tissue (fat, muscle, ligament), the
 //! needle is not rotated to steer, and the hub's pose is the robot's.
