@@ -446,9 +446,10 @@ pub struct TargetOutcome {
 
 /// The tip error of one insertion split by its sources, measured in the world against ground
 /// truth when the insertion completed (nothing of it reaches the controller). With `P` the true
-/// target (where the anatomy is then), `B` the target the controller believed (the plan's target through the registration
-/// it held), `Ĉ` the tip the controller's calibration puts at the true device-marker pose (as a
-/// noise-free tracker would show it) and `T` the true (needle's) tip, the five vectors (`SF`, mm)
+/// target (where the anatomy is then), `B` the target the controller believed (the plan's
+/// target through the registration it held), `Ĉ` the tip the controller's calibration puts at
+/// the true device-marker pose (as a noise-free tracker would show it) and `T` the needle's true
+/// tip, the five vectors (`SF`, mm)
 ///
 /// * registration `B − P̄`: the registered vs the true pose of the target's vertebra, at the
 ///   target, `P̄` the true target on the still anatomy (its mean position, what the images

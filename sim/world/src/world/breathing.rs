@@ -41,16 +41,6 @@ pub struct Breathing {
 }
 
 impl Breathing {
-    /// A patient who does not move.
-    #[must_use]
-    pub fn still() -> Self {
-        Self {
-            amplitude_ct_mm: [0.0; 3],
-            period_ns: NOMINAL_PERIOD_NS,
-            phase_rad: 0.0,
-        }
-    }
-
     /// The breathing of the run seeded `seed`, of peak anterior–posterior amplitude
     /// `amplitude_mm` (half of it cranio-caudal). A non-finite or negative amplitude is a
     /// still patient (the CLI rejects it before it gets here).
