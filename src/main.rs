@@ -579,19 +579,18 @@ fn scenario_config(args: &SimulateArgs, seed: u64) -> ScenarioConfig {
 fn simulate(args: &SimulateArgs) -> ExitCode {
     let mut all_ok = true;
     let mut errors = Vec::new();
-    if !(args.breathing_mm.is_finite() && (0.0..=10.0).contains(&args.breathing_mm)) {
-        eprintln!(
-            "error: --breathing-mm {}: the breathing amplitude must be 0–10 mm",
-            args.breathing_mm
-        );
-        return ExitCode::FAILURE;
-    }
-    if !(args.deflection_mm.is_finite() && (0.0..=10.0).contains(&args.deflection_mm)) {
-        eprintln!(
-            "error: --deflection-mm {}: the needle's deflection at 60 mm must be 0–10 mm",
-            args.deflection_mm
-        );
-        return ExitCode::FAILURE;
+    for (flag, what, mm) in [
+        ("--breathing-mm", "the breathing amplitude", args.breathing_mm),
+        (
+            "--deflection-mm",
+            "the needle's deflection at 60 mm",
+            args.deflection_mm,
+        ),
+    ] {
+        if !(mm.is_finite() && (0.0..=10.0).contains(&mm)) {
+            eprintln!("error: {flag} {mm}: {what} must be 0–10 mm");
+            return ExitCode::FAILURE;
+        }
     }
     if args.registration == Some(RegistrationArg::Pipeline) && args.fault == Some(FaultArg::BadRegistration) {
         eprintln!("error: --fault bad-registration replaces the registration; it needs --registration perfect");

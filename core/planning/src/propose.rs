@@ -452,14 +452,15 @@ pub fn propose_site(
             for p in span(p0, p1) {
                 for sv in span(s_inf - h, s_inf) {
                     let q = at(l, p, sv);
-                    if zone.signed_depth(&[q.x, q.y, q.z]) > -cfg.zone_margin_mm {
+                    let signed = zone.signed_depth(&[q.x, q.y, q.z]);
+                    if signed > -cfg.zone_margin_mm {
                         continue;
                     }
                     let room = field.centre_distance_at(&pt(q));
                     if room >= cfg.target_room_mm {
                         // Depth to 0.01 mm, so that points equally deep up to rounding (e.g.
                         // along the prism's axis) are ordered by their distance to the centroid.
-                        let depth = (-zone.signed_depth(&[q.x, q.y, q.z]) * 100.0).round();
+                        let depth = (-signed * 100.0).round();
                         cands.push((depth, (q - centre).norm(), q, room));
                     }
                 }
