@@ -99,6 +99,7 @@ fn example_ct(c: &mut Criterion) {
         init: IntraopInit {
             device: setup.device_init[..views].to_vec(),
             spine: Some(SpineInit::Manual(setup.spine_init)),
+            reported_views: Vec::new(),
         },
         seed: 20221101,
     };
@@ -228,6 +229,7 @@ fn phantoms(c: &mut Criterion) {
         init: IntraopInit {
             device: device_init,
             spine: Some(SpineInit::Manual(nudge * spine)),
+            reported_views: Vec::new(),
         },
         seed: 7,
     };

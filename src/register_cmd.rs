@@ -504,6 +504,7 @@ fn register(args: &RegisterArgs) -> Result<(), String> {
         init: IntraopInit {
             device: device_init,
             spine: spine_init,
+            reported_views: Vec::new(),
         },
         seed: spec.settings.seed,
     };

@@ -105,6 +105,10 @@ pub struct IntraopInit {
     pub device: Vec<Pose<Carm, Device>>,
     /// The spine's start (needed with spine images).
     pub spine: Option<SpineInit>,
+    /// The views `T_{Ck←C0}` as the C-arm reports them (its positioner angles about its
+    /// isocentre; view 0 identity), one per view, or empty: what
+    /// [`IntraopSettings::reported_views_weight`] blends the device-recovered views toward.
+    pub reported_views: Vec<Pose<CarmView, Carm>>,
 }
 
 /// An intra-operative registration problem.
@@ -175,6 +179,16 @@ pub struct IntraopSettings {
     /// neighbours and its final run stops on its tolerance).
     #[serde(default)]
     pub vertebra_again: bool,
+    /// With several views and [`IntraopInit::reported_views`]: each side view recovered from
+    /// the device is blended toward the C-arm's reported view by this weight (rotation by slerp,
+    /// translation linearly) before the multi-view device refinement; 0 keeps the device's
+    /// views (the paper), 1 takes the C-arm's. The device fixes a side view's orbital angle to
+    /// a few tenths of a degree, and every tenth of a degree moves the spine by about a
+    /// millimetre in depth relative to the device 220 mm above it (docs/simulation.md,
+    /// "Where the spine's offsets come from"); a C-arm whose angles repeat as well gives an
+    /// independent estimate of the same size, and the blend of the two is better than either.
+    #[serde(default)]
+    pub reported_views_weight: f64,
 }
 
 impl IntraopSettings {
@@ -204,6 +218,7 @@ impl IntraopSettings {
             view_refine: None,
             rigid_spine_all_views: false,
             vertebra_again: false,
+            reported_views_weight: 0.0,
         }
     }
 
@@ -257,6 +272,43 @@ impl IntraopSettings {
         s.extend(self.view_refine.as_ref());
         union_factors(&s)
     }
+}
+
+/// Blends each side view in `views` toward the C-arm's reported one by `weight`
+/// ([`IntraopSettings::reported_views_weight`]); nothing with a zero weight or no reported views.
+fn blend_reported_views(
+    views: &mut [Pose<CarmView, Carm>],
+    reported: &[Pose<CarmView, Carm>],
+    weight: f64,
+) -> Result<(), RegistrationError> {
+    if !(weight.is_finite() && (0.0..=1.0).contains(&weight)) {
+        return Err(setting(format!("reported_views_weight = {weight}: must lie in [0, 1]")));
+    }
+    if weight == 0.0 || reported.is_empty() {
+        return Ok(());
+    }
+    if reported.len() != views.len() {
+        return Err(setting(format!(
+            "init.reported_views has {} views for {} views with device images",
+            reported.len(),
+            views.len()
+        )));
+    }
+    for (v, r) in views.iter_mut().zip(reported).skip(1) {
+        // Slerp through `libm` (nalgebra's calls the platform's): along the shortest arc.
+        let qv = v.rotation();
+        let d = qv.inverse() * r.rotation();
+        let (w, im) = if d.w < 0.0 { (-d.w, -d.imag()) } else { (d.w, d.imag()) };
+        let s = libm::sqrt(im.x * im.x + im.y * im.y + im.z * im.z);
+        let q = if s < 1e-300 {
+            qv
+        } else {
+            qv * crate::se3::axis_angle(&(im / s), weight * 2.0 * libm::atan2(s, w))
+        };
+        let t = v.translation() * (1.0 - weight) + r.translation() * weight;
+        *v = Pose::from_parts(t, q);
+    }
+    Ok(())
 }
 
 fn union_factors(schedules: &[&Schedule]) -> Vec<f64> {
@@ -645,6 +697,7 @@ pub fn register(
             }
             let t = Instant::now();
             views = found.iter().map(|p| workflows::view_from_ref(p, &found[0])).collect();
+            blend_reported_views(&mut views, &problem.init.reported_views, settings.reported_views_weight)?;
             let r = workflows::device_in_views(
                 &per_view,
                 &views,
@@ -1022,6 +1075,63 @@ mod tests {
     use foramen_imaging::drr::{DrrObject, DrrSettings, render};
     use foramen_imaging::volume::Volume;
 
+    #[test]
+    fn the_reported_views_blend_along_the_arc_between_the_two_estimates() {
+        let deg = core::f64::consts::PI / 180.0;
+        let iso = Vector3::new(0.0, 0.0, 700.0);
+        let orbit = |a: f64, dx: f64| -> Pose<CarmView, Carm> {
+            let r = crate::se3::axis_angle(&Vector3::y(), a);
+            let c0_from_ck: Pose<Carm, CarmView> = Pose::from_parts(iso - r * iso + Vector3::new(dx, 0.0, 0.0), r);
+            c0_from_ck.inverse()
+        };
+        let recovered = vec![
+            Pose::identity_between(),
+            orbit(22.9 * deg, 0.4),
+            orbit(-22.1 * deg, 0.0),
+        ];
+        let reported = vec![
+            Pose::identity_between(),
+            orbit(22.5 * deg, 0.0),
+            orbit(-22.5 * deg, 0.0),
+        ];
+        let angle = |v: &Pose<CarmView, Carm>| {
+            let q = v.rotation();
+            2.0 * libm::atan2(q.imag().y, q.w)
+        };
+        // Weight 0 (the paper) and no reported views leave the device's views as they are.
+        for (reported, w) in [(&reported[..], 0.0), (&[][..], 0.5)] {
+            let mut v = recovered.clone();
+            blend_reported_views(&mut v, reported, w).unwrap();
+            assert_eq!(v, recovered);
+        }
+        // Halfway: the orbital angle and the translation halfway, view 0 untouched.
+        let mut v = recovered.clone();
+        blend_reported_views(&mut v, &reported, 0.5).unwrap();
+        assert_eq!(v[0], recovered[0]);
+        assert!((angle(&v[1]) / deg + 22.7).abs() < 1e-9, "{}", angle(&v[1]) / deg);
+        assert!((angle(&v[2]) / deg - 22.3).abs() < 1e-9, "{}", angle(&v[2]) / deg);
+        let t = (v[1].translation() - (recovered[1].translation() + reported[1].translation()) * 0.5).norm();
+        assert!(t < 1e-9, "{t}");
+        // Weight 1 takes the C-arm's views.
+        let mut v = recovered.clone();
+        blend_reported_views(&mut v, &reported, 1.0).unwrap();
+        for (a, b) in v.iter().zip(&reported).skip(1) {
+            let (r, mm) = crate::se3::magnitude(&Pose::<Carm, Carm>::from_isometry(*(a.inverse() * *b).isometry()));
+            assert!(r < 1e-12 && mm < 1e-9, "{r} {mm}");
+        }
+        // Bad input names itself.
+        for w in [-0.1, 1.5, f64::NAN] {
+            let e = blend_reported_views(&mut recovered.clone(), &reported, w)
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("reported_views_weight"), "{e}");
+        }
+        let e = blend_reported_views(&mut recovered.clone(), &reported[..2], 0.5)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("init.reported_views has 2 views for 3"), "{e}");
+    }
+
     /// A small asymmetric phantom, 1 mm voxels, centred on its frame.
     fn phantom<F: Frame>() -> Volume<F> {
         let n = 16;
@@ -1070,6 +1180,7 @@ mod tests {
             view_refine: None,
             rigid_spine_all_views: false,
             vertebra_again: false,
+            reported_views_weight: 0.0,
         }
     }
 
@@ -1159,6 +1270,7 @@ mod tests {
             init: IntraopInit {
                 device: s.init.clone(),
                 spine: None,
+                reported_views: Vec::new(),
             },
             seed: 9,
         }
@@ -1340,6 +1452,7 @@ mod tests {
             init: IntraopInit {
                 device: Vec::new(),
                 spine: Some(SpineInit::Manual(start)),
+                reported_views: Vec::new(),
             },
             seed: 3,
         };

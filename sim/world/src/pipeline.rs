@@ -244,6 +244,11 @@ impl PipelineSettings {
         intraop.rigid_spine_all_views = true;
         intraop.vertebra_again = true;
         intraop.view_refine = None;
+        // The side views half from the device, half from the C-arm's reported angles: the
+        // device-recovered views' rotation was measured at 0.2–0.5° off (seeds 1–20; 0.19° per
+        // axis), the simulated C-arm's repeats to ±0.3° per axis (0.17°), so equal weights
+        // (docs/simulation.md, "Where the spine's offsets come from").
+        intraop.reported_views_weight = 0.5;
         Self { seed, intraop }
     }
 
@@ -457,6 +462,7 @@ pub fn register(
         init: IntraopInit {
             device: inits.clone(),
             spine: Some(SpineInit::RelativeToDevice(d0_from_ct)),
+            reported_views: input.nominal_views.clone(),
         },
         seed: settings.seed,
     };

@@ -365,12 +365,12 @@ impl SimDevices {
     }
 
     /// The C-arm takes an image in its current (true) pose at `now`: the anatomy where the
-    /// breathing has it then, and the injector at the robot's true pose for a device image. Records it with the joint readings, and returns
-    /// it with the detector's geometry.
+    /// breathing has it then, and the injector at the robot's true pose for a device image.
+    /// Records it with the joint readings, and returns it with the detector's geometry.
     pub(super) fn or_acquire(&mut self, now: u64, image_id: u32, kind: ImageKind) -> Option<(Image, CarmGeometry)> {
         let q = self.q;
         let breath = self.breathing.offset_ct(now);
-        let breathing = self.breathing.pose(now);
+        let breathing: Pose<Ct, Ct> = Pose::from_parts(breath, UnitQuaternion::identity());
         let flange_from_device = self.true_flange_from_device();
         let rb_from_flange = self.true_kin.forward(&q);
         let or = self.or.as_mut()?;
