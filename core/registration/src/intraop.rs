@@ -275,7 +275,8 @@ impl IntraopSettings {
 }
 
 /// Blends each side view in `views` toward the C-arm's reported one by `weight`
-/// ([`IntraopSettings::reported_views_weight`]); nothing with a zero weight or no reported views.
+/// ([`IntraopSettings::reported_views_weight`]); nothing with a zero weight, an error when a
+/// positive weight has no reported view for every view.
 fn blend_reported_views(
     views: &mut [Pose<CarmView, Carm>],
     reported: &[Pose<CarmView, Carm>],
@@ -284,7 +285,7 @@ fn blend_reported_views(
     if !(weight.is_finite() && (0.0..=1.0).contains(&weight)) {
         return Err(setting(format!("reported_views_weight = {weight}: must lie in [0, 1]")));
     }
-    if weight == 0.0 || reported.is_empty() {
+    if weight == 0.0 {
         return Ok(());
     }
     if reported.len() != views.len() {
@@ -1098,10 +1099,10 @@ mod tests {
             let q = v.rotation();
             2.0 * libm::atan2(q.imag().y, q.w)
         };
-        // Weight 0 (the paper) and no reported views leave the device's views as they are.
-        for (reported, w) in [(&reported[..], 0.0), (&[][..], 0.5)] {
+        // Weight 0 (the paper) leaves the device's views as they are, with or without reported ones.
+        for reported in [&reported[..], &[][..]] {
             let mut v = recovered.clone();
-            blend_reported_views(&mut v, reported, w).unwrap();
+            blend_reported_views(&mut v, reported, 0.0).unwrap();
             assert_eq!(v, recovered);
         }
         // Halfway: the orbital angle and the translation halfway, view 0 untouched.
@@ -1126,10 +1127,12 @@ mod tests {
                 .to_string();
             assert!(e.contains("reported_views_weight"), "{e}");
         }
-        let e = blend_reported_views(&mut recovered.clone(), &reported[..2], 0.5)
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("init.reported_views has 2 views for 3"), "{e}");
+        for (r, n) in [(&reported[..2], 2), (&[][..], 0)] {
+            let e = blend_reported_views(&mut recovered.clone(), r, 0.5)
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(&format!("init.reported_views has {n} views for 3")), "{e}");
+        }
     }
 
     /// A small asymmetric phantom, 1 mm voxels, centred on its frame.
