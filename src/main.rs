@@ -185,6 +185,11 @@ struct SimulateArgs {
     /// simulation 20–25, its cadaver study 40–50).
     #[arg(long, default_value_t = 22.5)]
     side_view_deg: f64,
+    /// With `--registration pipeline`: the injection device's centre above the spine centre at
+    /// the taught acquisition configurations (mm, towards the detector). Its lowest point is
+    /// 37 mm below its centre; the example CT's back is about 60 mm above the spine centre.
+    #[arg(long, default_value_t = 160.0)]
+    device_height_mm: f64,
     /// Seed of every random number in the run (logged in the report).
     #[arg(long, default_value_t = 1)]
     seed: u64,
@@ -645,6 +650,7 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
             Some((plan, assets)) => {
                 let mut or = foramen_sim::OrSettings::new(seed);
                 or.carm.side_view_deg = args.side_view_deg;
+                or.device_height_mm = args.device_height_mm;
                 match Scenario::with_pipeline(cfg.clone(), plan.clone(), assets.clone(), or) {
                     Ok(s) => s,
                     Err(e) => {

@@ -170,7 +170,7 @@ mod no_leak {
         PipelineAssets::new(anatomy, device)
     }
 
-    fn scenario(seed: u64) -> Scenario {
+    fn scenario_with(seed: u64, or: OrSettings) -> Result<Scenario, foramen_sim::pipeline::PipelineError> {
         let base = Scenario::new(ScenarioConfig::default());
         let plan = base.plan().clone();
         let t = plan.targets[0].line.target.to_array();
@@ -181,9 +181,32 @@ mod no_leak {
             },
             plan,
             Arc::new(tiny_assets(t)),
-            OrSettings::new(seed),
+            or,
         )
-        .unwrap()
+    }
+
+    fn scenario(seed: u64) -> Scenario {
+        scenario_with(seed, OrSettings::new(seed)).unwrap()
+    }
+
+    #[test]
+    fn a_device_taught_into_the_patient_is_refused_naming_its_height() {
+        for h in [0.0, 20.0] {
+            let Err(e) = scenario_with(
+                1,
+                OrSettings {
+                    device_height_mm: h,
+                    ..OrSettings::new(1)
+                },
+            ) else {
+                panic!("device {h} mm above the spine centre was accepted");
+            };
+            let e = e.to_string();
+            assert!(e.contains(&format!("device_height_mm = {h}")), "{e}");
+            assert!(e.contains("highest skin entry"), "{e}");
+        }
+        // The default height leaves room.
+        assert!(scenario_with(1, OrSettings::new(1)).is_ok());
     }
 
     fn observations(s: &Scenario, value: f32) -> Observations {

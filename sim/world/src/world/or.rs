@@ -13,7 +13,7 @@ use foramen_controller::Controller;
 use foramen_controller::config::Plan;
 use foramen_controller::event::{ImageKind, RegistrationResult};
 use foramen_controller::kinematics::{DhParams, Kinematics};
-use foramen_geometry::{Carm, Ct, Device, DeviceMarker, Flange, PatientRef, Point, Pose, RobotBase, Vertebra};
+use foramen_geometry::{Carm, Ct, Device, DeviceMarker, Flange, PatientRef, Point, Pose, RobotBase, Vertebra, Voxel};
 use foramen_imaging::camera::CarmGeometry;
 use foramen_imaging::drr::{DrrObject, DrrRequest, DrrSettings, render_batch};
 use foramen_imaging::image::Image;
@@ -56,7 +56,7 @@ pub struct OrSettings {
 
 impl OrSettings {
     /// The default simulated OR with the fast registration settings ([`PipelineSettings::fast`]),
-    /// seeded by `seed`: placement ±5 mm / ±2°, deformation ±5°, device 220 mm above the spine,
+    /// seeded by `seed`: placement ±5 mm / ±2°, deformation ±5°, device 160 mm above the spine,
     /// result after 15 s (the paper's registration-time target).
     #[must_use]
     pub fn new(seed: u64) -> Self {
@@ -65,7 +65,7 @@ impl OrSettings {
             placement_mm: 5.0,
             placement_deg: 2.0,
             deform_deg: 5.0,
-            device_height_mm: 220.0,
+            device_height_mm: 160.0,
             registration: PipelineSettings::fast(seed),
             latency_ns: 15 * S,
         }
@@ -272,6 +272,23 @@ impl Scenario {
         let h = core::f64::consts::FRAC_PI_2;
         let seed_q = [0.0, -h, h, -h, -h, 0.0];
         let n_configs = config.acquisition.configs.len().max(1);
+        // The device must stay clear of the patient: the highest skin entry of the plan (at the
+        // nominal placement) and the device grid's corners, both as heights along `up` from the
+        // spine centre.
+        let height = |p: Vector3<f64>| (p - centre_rb.coords.coords).dot(&up);
+        let skin = plan
+            .targets
+            .iter()
+            .map(|t| height((nominal_rb_from_ct * t.line.entry).coords.coords))
+            .fold(f64::NEG_INFINITY, f64::max);
+        let grid = &assets.device.volume;
+        let e = grid.extent_mm();
+        let corners: Vec<Point<Device>> = (0..8u8)
+            .map(|c| {
+                let at = |bit: u8, a: usize| if c & bit == 0 { 0.0 } else { e[a] };
+                grid.frame_from_voxel * Point::<Voxel>::new(at(1, 0), at(2, 1), at(4, 2))
+            })
+            .collect();
         let mut configs = heapless::Vec::new();
         for j in 0..n_configs {
             let (dx, lean, tilt) = match j % 3 {
@@ -284,6 +301,18 @@ impl Scenario {
                 * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), core::f64::consts::PI);
             let centre = centre_rb.coords.coords + up * settings.device_height_mm + Vector3::new(dx, 0.0, 0.0);
             let rb_from_device: Pose<RobotBase, Device> = Pose::from_parts(centre, r);
+            let lowest = corners
+                .iter()
+                .map(|p| height((rb_from_device * *p).coords.coords))
+                .fold(f64::INFINITY, f64::min);
+            if lowest <= skin {
+                return Err(bad(format!(
+                    "OR setting device_height_mm = {}: taught configuration {j} puts the device's \
+                     lowest point {lowest:.1} mm above the spine centre, not above the plan's \
+                     highest skin entry ({skin:.1} mm)",
+                    settings.device_height_mm
+                )));
+            }
             let flange = rb_from_device * s.dev.true_flange_from_device().inverse();
             let q = nominal_kin
                 .inverse(&flange, &seed_q, &limits, 300, 1e-6, 1e-8)
@@ -369,8 +398,8 @@ impl SimDevices {
     /// Records it with the joint readings, and returns it with the detector's geometry.
     pub(super) fn or_acquire(&mut self, now: u64, image_id: u32, kind: ImageKind) -> Option<(Image, CarmGeometry)> {
         let q = self.q;
-        let breath = self.breathing.offset_ct(now);
-        let breathing: Pose<Ct, Ct> = Pose::from_parts(breath, UnitQuaternion::identity());
+        let breathing: Pose<Ct, Ct> = self.breathing.pose(now);
+        let breath = breathing.translation();
         let flange_from_device = self.true_flange_from_device();
         let rb_from_flange = self.true_kin.forward(&q);
         let or = self.or.as_mut()?;
