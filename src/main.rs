@@ -1012,6 +1012,18 @@ fn print_registration(r: &foramen_sim::RegistrationReport) {
     {
         outln!("  {:<22} {:7.3} mm  {:6.3}°", e.name, e.mm, e.deg);
     }
+    if !r.relative_to_device.is_empty() {
+        let depths: Vec<String> = r
+            .relative_to_device
+            .iter()
+            .map(|o| format!("{:+.2}", o.depth_mm))
+            .collect();
+        let across = r.relative_to_device.iter().map(|o| o.in_plane_mm).fold(0.0, f64::max);
+        outln!(
+            "  vertebrae relative to the device in C0: depth {} mm, across the ray at most {across:.2} mm",
+            depths.join(" ")
+        );
+    }
     if let Some(res) = &r.result {
         let m = &res.metrics;
         outln!(

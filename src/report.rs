@@ -438,6 +438,26 @@ fn sections(r: &RunReport<'_>, pictures: &[(String, String)], overlays: &[(Strin
                 .map(|e| vec![e.name.clone(), format!("{:.3}", e.mm), format!("{:.3}", e.deg)])
                 .collect(),
         });
+        if !reg.relative_to_device.is_empty() {
+            s.text.push(
+                "Each vertebra's position error relative to the device's in the reference view C0 (centroid against the device's rotation centre): the part that survives the chain through the device and the tracker into the patient frame. Depth is along C0's central ray; the side views' angles act there."
+                    .into(),
+            );
+            s.tables.push(Table {
+                header: vec!["vertebra", "depth (mm)", "across the ray (mm)"],
+                rows: reg
+                    .relative_to_device
+                    .iter()
+                    .map(|o| {
+                        vec![
+                            o.name.clone(),
+                            format!("{:+.3}", o.depth_mm),
+                            format!("{:.3}", o.in_plane_mm),
+                        ]
+                    })
+                    .collect(),
+            });
+        }
         if let Some(res) = &reg.result {
             let m = &res.metrics;
             s.text.push(format!(

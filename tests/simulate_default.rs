@@ -50,6 +50,24 @@ fn the_default_procedure_completes_within_the_targets_and_replays_bit_exactly() 
         })
         .collect();
     assert_eq!(vertebrae.len(), 5, "{out}");
+    // The investigators' diagnostic: each vertebra's depth relative to the device in C0, the
+    // part of the error that reaches the patient frame, within the same 3 mm.
+    let line = out
+        .lines()
+        .find_map(|l| {
+            l.trim_start()
+                .strip_prefix("vertebrae relative to the device in C0: depth ")
+        })
+        .unwrap_or_else(|| panic!("no relative depth line in:\n{out}"));
+    let depths: Vec<f64> = line
+        .split(" mm")
+        .next()
+        .expect("depths")
+        .split_whitespace()
+        .map(|d| d.parse().unwrap_or_else(|e| panic!("`{line}`: {e}")))
+        .collect();
+    assert_eq!(depths.len(), 5, "{line}");
+    assert!(depths.iter().all(|d| d.abs() < 3.0), "relative depths {depths:?}");
     assert!(vertebrae.iter().all(|&e| e < 3.0), "vertebra errors {vertebrae:?}");
     let report = dir.join("procedure-report");
     for f in [

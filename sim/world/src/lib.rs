@@ -25,6 +25,6 @@ pub mod world;
 
 pub use world::{
     ErrorBudget, ExpectedEnd, Fault, FaultRecord, FaultScenario, FaultState, Faulty, Input, ObjectError, Observations,
-    OperatingRoom, OrSettings, RegistrationReport, RegistrationSource, RunOutcome, Scenario, ScenarioConfig,
-    SimDevices, StepSink, TargetOutcome, TrueChain, true_chain,
+    OperatingRoom, OrSettings, RegistrationReport, RegistrationSource, RelativeOffset, RunOutcome, Scenario,
+    ScenarioConfig, SimDevices, StepSink, TargetOutcome, TrueChain, true_chain,
 };

@@ -27,7 +27,7 @@ pub use breathing::Breathing;
 pub use devices::SimDevices;
 pub use faults::{FaultRecord, FaultState, Faulty};
 pub use needle::NeedleDeflection;
-pub use or::{ObjectError, Observations, OperatingRoom, OrSettings, RegistrationReport};
+pub use or::{ObjectError, Observations, OperatingRoom, OrSettings, RegistrationReport, RelativeOffset};
 
 const MS: u64 = 1_000_000;
 const S: u64 = 1_000_000_000;

@@ -97,6 +97,11 @@ pub struct RegistrationReport {
     pub device: Vec<ObjectError>,
     /// Each recovered view `T_{Ck←C0}` (translation at the spine centre).
     pub views: Vec<ObjectError>,
+    /// Each vertebra's position error relative to the device's, in the reference view `C0`
+    /// (centroid against the device's rotation centre): what survives the chain through the
+    /// device into the patient frame. Depth is along `C0`'s central ray, where the side views'
+    /// angles act.
+    pub relative_to_device: Vec<RelativeOffset>,
     /// The initial estimates' errors: the device per view (at its rotation centre), then the
     /// rigid spine (at each vertebra's centroid frame, the worst).
     pub init: Vec<ObjectError>,
@@ -104,6 +109,18 @@ pub struct RegistrationReport {
     pub result: Option<RegistrationResult>,
     /// Why there was no result.
     pub error: Option<String>,
+}
+
+/// An object's position error relative to another's, split along the reference view's central
+/// ray (mm).
+#[derive(Clone, Debug, PartialEq)]
+pub struct RelativeOffset {
+    /// Which object.
+    pub name: String,
+    /// Across the ray (the image plane's two axes, their norm).
+    pub in_plane_mm: f64,
+    /// Along the ray (`C0`'s z, towards the detector positive).
+    pub depth_mm: f64,
 }
 
 /// What the C-arm delivered so far in this acquisition.
@@ -591,6 +608,7 @@ impl Scenario {
                 request_id,
                 vertebrae: Vec::new(),
                 vertebrae_in_carm: Vec::new(),
+                relative_to_device: Vec::new(),
                 device: Vec::new(),
                 views: Vec::new(),
                 init: Vec::new(),
@@ -616,6 +634,7 @@ impl Scenario {
                 request_id,
                 vertebrae: Vec::new(),
                 vertebrae_in_carm: Vec::new(),
+                relative_to_device: Vec::new(),
                 device: Vec::new(),
                 views: Vec::new(),
                 init: Vec::new(),
@@ -646,9 +665,11 @@ impl Scenario {
         let configs = self.controller.config().acquisition.configs.clone();
         let mut device = Vec::new();
         let mut init = Vec::new();
+        let mut device_offset = None;
         if let Some(q0) = or.observations.joints.first().copied().flatten() {
             let truth = or.poses.true_carm_from_rb * self.dev.true_kin.forward(&q0) * flange_from_device;
             device.push(error_of("device C0←D0".into(), &at_pivot(truth), &at_pivot(out.device)));
+            device_offset = Some(at_pivot(out.device).translation() - at_pivot(truth).translation());
             for (k, (v, est)) in or.poses.true_views.iter().zip(&out.device_init).enumerate() {
                 let t: Pose<Carm, Device> = Pose::from_isometry(*(*v * truth).isometry());
                 init.push(error_of(format!("device init view {k}"), &at_pivot(t), &at_pivot(*est)));
@@ -675,6 +696,22 @@ impl Scenario {
                 error_of(format!("{} in C0", v.name), &truth, &(*est * v.centroid_frame))
             })
             .collect();
+        let relative_to_device = device_offset.map_or_else(Vec::new, |dev| {
+            a.vertebrae
+                .iter()
+                .zip(&or.deformation)
+                .zip(&out.vertebrae)
+                .map(|((v, d), est)| {
+                    let truth: Pose<Carm, Vertebra> = carm_from_ct * *d * v.centroid_frame;
+                    let r = (*est * v.centroid_frame).translation() - truth.translation() - dev;
+                    RelativeOffset {
+                        name: v.name.clone(),
+                        in_plane_mm: r.x.hypot(r.y),
+                        depth_mm: r.z,
+                    }
+                })
+                .collect()
+        });
         for (j, (q, reg)) in configs.iter().zip(&out.result.device_in_sf).enumerate() {
             let truth: Pose<PatientRef, Device> =
                 self.dev.rb_from_sf.inverse() * self.dev.true_kin.forward(q) * flange_from_device;
@@ -711,6 +748,7 @@ impl Scenario {
             request_id,
             vertebrae,
             vertebrae_in_carm,
+            relative_to_device,
             device,
             views,
             init,
