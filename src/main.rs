@@ -186,8 +186,9 @@ struct SimulateArgs {
     #[arg(long, default_value_t = 22.5)]
     side_view_deg: f64,
     /// With `--registration pipeline`: the injection device's centre above the spine centre at
-    /// the taught acquisition configurations (mm, towards the detector). Its lowest point is
-    /// 37 mm below its centre; the example CT's back is about 60 mm above the spine centre.
+    /// the taught acquisition configurations (mm, towards the detector). A height that puts the
+    /// device's grid at or below the plan's highest skin entry is refused (on the example CT
+    /// that entry is 65.7 mm above the spine centre, and 110 mm is refused).
     #[arg(long, default_value_t = 160.0)]
     device_height_mm: f64,
     /// Seed of every random number in the run (logged in the report).
