@@ -245,6 +245,12 @@ struct SimulateArgs {
     /// in simulated images, about a minute), `truth` (the true chain) or a calibration file.
     #[arg(long, default_value = "simulate")]
     calibration: calibrate_cmd::CalibrationSpec,
+    /// Reach the robot over the wire: our RTDE driver on loopback TCP to the UR emulator, which
+    /// runs our uploaded URScript program and integrates the simulated OR's joints (the
+    /// controller's inputs are the in-process run's, bit for bit). The tracker, C-arm and
+    /// injector are still reached in-process.
+    #[arg(long)]
+    over_wire: bool,
 }
 
 impl SimulateArgs {
@@ -662,6 +668,15 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
             }
         };
         let cfg = scenario.scenario_config().clone();
+        if args.over_wire {
+            match foramen_emulators::wire::WireRobot::start(scenario.period()) {
+                Ok(link) => scenario.robot_link = Some(Box::new(link)),
+                Err(e) => {
+                    eprintln!("error: --over-wire: {e}");
+                    return ExitCode::FAILURE;
+                }
+            }
+        }
         let path = log_path(&args.log, args.runs, seed);
         if !args.no_log {
             let mut meta = LogMeta {
@@ -670,8 +685,14 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
                 ..LogMeta::default()
             };
             meta.seeds.insert("scenario".into(), seed.to_string());
-            meta.devices
-                .insert("robot".into(), format!("simulated {:?}", cfg.robot));
+            meta.devices.insert(
+                "robot".into(),
+                if args.over_wire {
+                    format!("simulated {:?} over UR RTDE to the UR emulator (loopback)", cfg.robot)
+                } else {
+                    format!("simulated {:?}", cfg.robot)
+                },
+            );
             meta.devices
                 .insert("tracker".into(), "simulated optical tracker".into());
             // Pacing changes only the wall-clock speed, never an input: leave it out so that a
@@ -711,6 +732,9 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
         let outcome = scenario.run();
         let elapsed = wall.elapsed();
         print_report(&outcome, elapsed.as_secs_f64());
+        if let Some(link) = &scenario.robot_link {
+            outln!("robot over the wire: {}", link.describe());
+        }
         outln!(
             "{}",
             calibrate_cmd::describe_procedure_calibration(calibration.as_ref())

@@ -16,3 +16,4 @@ pub mod carm;
 pub mod ndi;
 pub mod slicer;
 pub mod ur;
+pub mod wire;

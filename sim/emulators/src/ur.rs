@@ -101,6 +101,24 @@ pub enum UrEmulatorError {
     },
 }
 
+/// Why a stepped cycle ([`UrEmulator::step`]) did not run.
+#[derive(Debug, Clone, PartialEq, Eq, Error)]
+pub enum StepError {
+    /// The emulator has its own physics thread ([`UrEmulator::start`]): it is not stepped.
+    #[error("UR emulator: stepped, but it runs on its own clock")]
+    NotStepped,
+    /// The host's last write had not been applied when the wait ran out.
+    #[error("UR emulator: {applied} input packages applied, {expected} expected, after {waited:?}")]
+    InputsNotApplied {
+        /// The packages expected.
+        expected: u64,
+        /// The packages applied.
+        applied: u64,
+        /// How long it waited.
+        waited: Duration,
+    },
+}
+
 /// Where the emulator listens and which controller it claims to be.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct UrEmulatorConfig {
@@ -445,7 +463,9 @@ struct Watchdog {
 
 /// The controller: the one physics model and everything the programs and clients change.
 struct State {
-    dev: SimDevices,
+    /// The joints the emulator owns ([`UrEmulator::start`]); `None` when it is stepped around
+    /// the caller's ([`UrEmulator::start_stepped`]).
+    dev: Option<SimDevices>,
     tick: u64,
     robot_mode: i32,
     safety_mode: i32,
@@ -529,11 +549,21 @@ impl State {
         self.speedj.hold_ticks = 0;
     }
 
-    /// One controller cycle: the watchdog, the program's cycle, the physics.
-    fn step(&mut self, period_ns: u64) -> Snapshot {
+    /// One controller cycle of the emulator's own joints, on its own clock (`None` when it
+    /// has none: a stepped emulator).
+    fn step(&mut self, period_ns: u64) -> Option<Snapshot> {
+        let mut dev = self.dev.take()?;
+        let now = (self.tick + 1).saturating_mul(period_ns);
+        let snap = self.step_with(period_ns, now, &mut dev);
+        self.dev = Some(dev);
+        Some(snap)
+    }
+
+    /// One controller cycle at `now` (ns) integrating `dev`'s joints: the watchdog, the
+    /// program's cycle, the physics.
+    fn step_with(&mut self, period_ns: u64, now: u64, dev: &mut SimDevices) -> Snapshot {
         self.tick += 1;
         self.stats.ticks += 1;
-        let now = self.tick.saturating_mul(period_ns);
         let dt = period_ns as f64 * 1e-9;
         if self.runtime == Runtime::Playing {
             if let Some(w) = self.watchdog {
@@ -609,14 +639,14 @@ impl State {
                 }
             }
         }
-        let _ = Robot::command_joint_velocity(&mut self.dev, now, &qd, period_ns);
-        let rs = self.dev.tick(now);
-        let flange = self.dev.true_flange_pose();
+        let _ = Robot::command_joint_velocity(dev, now, &qd, period_ns);
+        let rs = dev.tick(now);
+        let flange = dev.true_flange_pose();
         let t = flange.translation() * 1e-3;
         let r = flange.rotation().scaled_axis();
         Snapshot {
             tick: self.tick,
-            timestamp: self.tick as f64 * dt,
+            timestamp: now as f64 * 1e-9,
             q: rs.q,
             qd: rs.qd,
             tcp: [t.x, t.y, t.z, r.x, r.y, r.z],
@@ -657,6 +687,8 @@ struct Shared {
     state: Mutex<State>,
     published: Mutex<Published>,
     ticked: Condvar,
+    /// Notified when an RTDE input package has been applied to the registers.
+    applied: Condvar,
     faults: Mutex<Faults>,
     conns: Mutex<BTreeMap<u64, TcpStream>>,
     next_conn: AtomicU64,
@@ -741,6 +773,23 @@ impl UrEmulator {
     /// A port that cannot be bound, or a thread that cannot be started.
     pub fn start(dev: SimDevices, config: &UrEmulatorConfig) -> Result<Self, UrEmulatorError> {
         let period_ns = Robot::period_ns(&dev).max(1);
+        Self::launch(Some(dev), period_ns, config)
+    }
+
+    /// Starts the emulator with no joints and no clock of its own: each controller cycle is
+    /// one [`UrEmulator::step`] by the caller, which integrates the caller's devices (the
+    /// simulated OR's, so that the procedure over the wire has one physics model and stays
+    /// deterministic). Powered on, brakes released, no program running; nothing is published
+    /// before the first step.
+    ///
+    /// # Errors
+    /// As [`UrEmulator::start`].
+    pub fn start_stepped(period_ns: u64, config: &UrEmulatorConfig) -> Result<Self, UrEmulatorError> {
+        Self::launch(None, period_ns.max(1), config)
+    }
+
+    fn launch(dev: Option<SimDevices>, period_ns: u64, config: &UrEmulatorConfig) -> Result<Self, UrEmulatorError> {
+        let owned = dev.is_some();
         let e_series = period_ns <= 2_000_000;
         let version = config.version.unwrap_or(if e_series {
             [5, 12, 0, 1_101_534]
@@ -770,9 +819,10 @@ impl UrEmulator {
         let shared = Arc::new(Shared {
             state: Mutex::new(state),
             published: Mutex::new(Published {
-                ring: VecDeque::from([first]),
+                ring: first.into_iter().collect(),
             }),
             ticked: Condvar::new(),
+            applied: Condvar::new(),
             faults: Mutex::new(Faults::default()),
             conns: Mutex::new(BTreeMap::new()),
             next_conn: AtomicU64::new(1),
@@ -798,8 +848,10 @@ impl UrEmulator {
                     source,
                 })
         };
-        let s = Arc::clone(&shared);
-        emu.threads.push(spawn("ur-physics", Box::new(move || physics(&s)))?);
+        if owned {
+            let s = Arc::clone(&shared);
+            emu.threads.push(spawn("ur-physics", Box::new(move || physics(&s)))?);
+        }
         for (name, l, service) in [
             ("ur-rtde-accept", l_rtde, Service::Rtde),
             ("ur-dashboard-accept", l_dash, Service::Dashboard),
@@ -871,6 +923,71 @@ impl UrEmulator {
         lock(&self.shared.state).stats
     }
 
+    /// One controller cycle of a stepped emulator ([`UrEmulator::start_stepped`]) at `now`
+    /// (ns, the caller's clock; the state's `timestamp` is `now` in seconds), integrating
+    /// `plant`'s joints, published to every RTDE connection like a tick of the physics thread.
+    ///
+    /// With `applied: Some(n)` it first waits, up to `timeout`, until `n` RTDE input packages
+    /// have been applied since the emulator started ([`UrEmulatorStats::inputs_applied`]: the
+    /// host counts what it wrote), so that the cycle takes exactly what the host wrote before
+    /// it, as a real controller does when the host keeps to its cycle; `None`: no host to wait
+    /// for (the robot runs on without one).
+    ///
+    /// # Errors
+    /// [`StepError::NotStepped`] for an emulator with a physics thread;
+    /// [`StepError::InputsNotApplied`] when the writes did not arrive in time.
+    pub fn step(
+        &self,
+        now: u64,
+        plant: &mut SimDevices,
+        applied: Option<u64>,
+        timeout: Duration,
+    ) -> Result<u64, StepError> {
+        let deadline = Instant::now() + timeout;
+        let snap = {
+            let mut st = lock(&self.shared.state);
+            if st.dev.is_some() {
+                return Err(StepError::NotStepped);
+            }
+            while let Some(expected) = applied
+                && st.stats.inputs_applied < expected
+            {
+                let left = deadline.saturating_duration_since(Instant::now());
+                if left.is_zero() || self.shared.stopping() {
+                    return Err(StepError::InputsNotApplied {
+                        expected,
+                        applied: st.stats.inputs_applied,
+                        waited: timeout,
+                    });
+                }
+                st = self
+                    .shared
+                    .applied
+                    .wait_timeout(st, left.min(POLL))
+                    .unwrap_or_else(PoisonError::into_inner)
+                    .0;
+            }
+            st.step_with(self.shared.period_ns, now, plant)
+        };
+        let tick = snap.tick;
+        {
+            let mut p = lock(&self.shared.published);
+            if p.ring.len() >= RING {
+                p.ring.pop_front();
+            }
+            p.ring.push_back(snap);
+        }
+        self.shared.ticked.notify_all();
+        Ok(tick)
+    }
+
+    /// Whether a program is playing (the uploaded `foramen_speedj` program, once the script
+    /// port has taken it).
+    #[must_use]
+    pub fn program_playing(&self) -> bool {
+        lock(&self.shared.state).runtime == Runtime::Playing
+    }
+
     /// Fault: closes every open connection (RTDE, Dashboard, script) now; new ones are accepted.
     pub fn drop_connections(&self) {
         let conns = lock(&self.shared.conns);
@@ -928,7 +1045,7 @@ fn physics(shared: &Shared) {
         }
         let snap = {
             let mut st = lock(&shared.state);
-            let snap = st.step(shared.period_ns);
+            let Some(snap) = st.step(shared.period_ns) else { return };
             let late = Instant::now().saturating_duration_since(next);
             if late > period {
                 st.stats.overruns += 1;
@@ -1218,6 +1335,8 @@ fn handle_client(shared: &Shared, session: &Mutex<RtdeSession>, m: ClientMessage
                         }
                     }
                     st.stats.inputs_applied += 1;
+                    drop(st);
+                    shared.applied.notify_all();
                 }
                 Err(e) => {
                     drop(s);

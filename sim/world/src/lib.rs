@@ -24,7 +24,8 @@ pub mod pipeline;
 pub mod world;
 
 pub use world::{
-    ErrorBudget, ExpectedEnd, Fault, FaultRecord, FaultScenario, FaultState, Faulty, Input, ObjectError, Observations,
-    OperatingRoom, OrSettings, RegistrationReport, RegistrationSource, RelativeOffset, RunOutcome, Scenario,
-    ScenarioConfig, SimDevices, StepSink, TargetOutcome, TrueChain, true_chain,
+    DeviceSet, DeviceSetError, ErrorBudget, ExpectedEnd, Fault, FaultRecord, FaultScenario, FaultState, Faulty, Input,
+    LinkError, ObjectError, Observations, OperatingRoom, OrSettings, RegistrationReport, RegistrationSource,
+    RelativeOffset, RobotLink, RunOutcome, Scenario, ScenarioConfig, SimDevices, StepSink, TargetOutcome, TrueChain,
+    true_chain,
 };

@@ -20,12 +20,14 @@ use rand_distr::{Distribution, Normal};
 mod breathing;
 mod devices;
 mod faults;
+mod link;
 mod needle;
 mod or;
 
 pub use breathing::Breathing;
 pub use devices::SimDevices;
 pub use faults::{FaultRecord, FaultState, Faulty};
+pub use link::{DeviceSet, DeviceSetError, LinkError, RobotLink};
 pub use needle::NeedleDeflection;
 pub use or::{ObjectError, Observations, OperatingRoom, OrSettings, RegistrationReport, RelativeOffset};
 
@@ -565,6 +567,10 @@ pub struct Scenario {
     pub traces: Vec<Trace>,
     /// Receives every step as it happens (the procedure recorder, on the live path).
     pub sink: Option<Box<dyn StepSink>>,
+    /// The robot over the wire (its protocol driver and emulator), if set: the loop then
+    /// reaches the robot through it, and its emulated controller integrates these devices'
+    /// joints; `None`: the simulated robot directly.
+    pub robot_link: Option<Box<dyn RobotLink>>,
 }
 
 /// Observer of every controller step: the procedure recorder implements it. `input` is called
@@ -754,6 +760,7 @@ impl Scenario {
             commands: Vec::new(),
             traces: Vec::new(),
             sink: None,
+            robot_link: None,
         }
     }
 
@@ -797,9 +804,12 @@ impl Scenario {
 
     /// The simulated devices with the configured faults injected: the only way the loop
     /// reaches a device.
-    fn devices(&mut self) -> Faulty<'_, SimDevices> {
+    fn devices(&mut self) -> Faulty<'_, DeviceSet<'_>> {
         Faulty {
-            inner: &mut self.dev,
+            inner: DeviceSet {
+                sim: &mut self.dev,
+                robot: self.robot_link.as_deref_mut(),
+            },
             state: &mut self.faults,
         }
     }
@@ -1174,7 +1184,7 @@ impl Scenario {
                                 }
                                 Fault::EStop { .. } | Fault::ProtectiveStop { .. } => {
                                     // The robot brakes at once.
-                                    let r = Robot::stop(&mut self.dev, now);
+                                    let r = Robot::stop(&mut self.devices(), now);
                                     self.device_error(now, "robot", r);
                                 }
                                 Fault::ForceSpike { .. } | Fault::StaleRobot { .. } | Fault::LostImage { .. } => {}

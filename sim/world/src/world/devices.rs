@@ -152,6 +152,17 @@ impl SimDevices {
         self.true_kin.forward(&self.q)
     }
 
+    /// Whether the robot's state report is due at `now` (its schedule, for a robot reached
+    /// over the wire whose emulated controller cycles on it).
+    pub(crate) fn robot_due(&self, now: u64) -> bool {
+        now >= self.next_robot
+    }
+
+    /// Moves the robot's schedule on by one period (the cycle due now has been taken).
+    pub(crate) fn advance_robot_schedule(&mut self) {
+        self.next_robot += self.period;
+    }
+
     /// Advances the true robot by one control period with the last commanded velocity (zero
     /// once the `speedj` hold time has passed) and returns its state report.
     pub fn tick(&mut self, now: u64) -> RobotState {
@@ -398,7 +409,7 @@ mod tests {
     use foramen_drivers::{Carm, ImageRequest, Injector, Robot, Tracker};
 
     use super::{IMAGE_LATENCY_NS, MS};
-    use crate::world::{Fault, FaultState, Faulty};
+    use crate::world::{DeviceSet, Fault, FaultState, Faulty};
     use crate::{Scenario, ScenarioConfig};
 
     fn scenario(faults: Vec<Fault>) -> Scenario {
@@ -488,7 +499,7 @@ mod tests {
         assert_eq!(state.arm_at_depth(0, 1.0).len(), 2, "the two depth faults fire");
         assert!(state.arm_at_depth(8 * MS, 2.0).is_empty(), "once");
         let mut f = Faulty {
-            inner: &mut s.dev,
+            inner: DeviceSet::simulated(&mut s.dev),
             state: &mut state,
         };
         // The first image is lost, the second arrives.

@@ -96,10 +96,10 @@ impl FaultState {
 }
 
 /// Devices `D` with the configured faults injected (a view over the devices and the fault
-/// state, made for each call).
+/// state, made for each call; `D` is itself a view, e.g. a [`super::DeviceSet`]).
 pub struct Faulty<'a, D> {
     /// The devices.
-    pub inner: &'a mut D,
+    pub inner: D,
     /// The faults.
     pub state: &'a mut FaultState,
 }

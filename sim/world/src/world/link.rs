@@ -1,0 +1,191 @@
+//! Devices reached over the wire: a [`RobotLink`] puts a real protocol driver and a loopback
+//! emulator between the scenario loop and the simulated OR's physics, and [`DeviceSet`] is what
+//! the loop reaches through the device traits (the simulated devices, with the robot through its
+//! link when one is set).
+//!
+//! The physics stays one model: the emulator does not own joints of its own; each controller
+//! cycle it runs its program on what the host has written and integrates *the scenario's*
+//! [`SimDevices`] once ([`RobotLink::cycle`]). The loop still owns the clock: a cycle happens
+//! when the simulated robot is due, and the driver then blocks until the state package of that
+//! cycle has come through the socket, so an over-the-wire run is as deterministic as an
+//! in-process one.
+
+use foramen_controller::event::{InjectorState, RobotState, TrackerSample};
+use foramen_drivers::{
+    Carm, DeviceError, ErrorKind, ImageRequest, Injector, Nanos, Robot, SimError, Tracker, XrayImage,
+};
+
+use super::SimDevices;
+
+/// An error of a device reached over the wire (its driver's or its emulator's), classified.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{device} over the wire: {message}")]
+pub struct LinkError {
+    /// Which device.
+    pub device: &'static str,
+    /// The failure's kind (the driver's classification).
+    pub kind: ErrorKind,
+    /// What failed, in words.
+    pub message: String,
+}
+
+impl DeviceError for LinkError {
+    fn kind(&self) -> ErrorKind {
+        self.kind
+    }
+}
+
+/// A robot reached through its wire protocol (a driver connected to an emulator) whose
+/// emulated controller integrates the simulated OR's joints.
+pub trait RobotLink: Send {
+    /// One line for the report: the protocol, the addresses and the link's counters.
+    fn describe(&self) -> String;
+
+    /// The controller cycles run over the link so far.
+    fn cycles(&self) -> u64;
+
+    /// One controller cycle at `now`: the emulated controller takes what the host has written,
+    /// runs its program's cycle, integrates `plant`'s joints once and publishes its state; the
+    /// driver then reads that state package from the wire.
+    ///
+    /// # Errors
+    /// The driver's or the emulator's error (the runtime treats the robot's stream as stale).
+    fn cycle(&mut self, plant: &mut SimDevices, now: Nanos) -> Result<Option<RobotState>, LinkError>;
+
+    /// Joint velocities (rad/s) from `now`, held for `hold_ns`, written by the driver.
+    ///
+    /// # Errors
+    /// The driver's error.
+    fn command_joint_velocity(&mut self, now: Nanos, qd: &[f64; 6], hold_ns: Nanos) -> Result<(), LinkError>;
+
+    /// Zero joint velocity from `now`, written by the driver.
+    ///
+    /// # Errors
+    /// The driver's error.
+    fn stop(&mut self, now: Nanos) -> Result<(), LinkError>;
+}
+
+/// The error of a [`DeviceSet`]: a simulated device's or a linked one's.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum DeviceSetError {
+    /// A simulated device's error.
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    /// A device reached over the wire failed.
+    #[error(transparent)]
+    Link(#[from] LinkError),
+}
+
+impl DeviceError for DeviceSetError {
+    fn kind(&self) -> ErrorKind {
+        match self {
+            Self::Sim(e) => e.kind(),
+            Self::Link(e) => e.kind(),
+        }
+    }
+}
+
+/// The devices the scenario loop reaches: the simulated ones, with the robot through its
+/// [`RobotLink`] when one is set.
+pub struct DeviceSet<'a> {
+    /// The simulated devices (and the physics every link integrates).
+    pub sim: &'a mut SimDevices,
+    /// The robot over the wire, if set.
+    pub robot: Option<&'a mut (dyn RobotLink + 'static)>,
+}
+
+impl<'a> DeviceSet<'a> {
+    /// The simulated devices only.
+    pub fn simulated(sim: &'a mut SimDevices) -> Self {
+        Self { sim, robot: None }
+    }
+}
+
+impl Robot for DeviceSet<'_> {
+    type Error = DeviceSetError;
+
+    fn period_ns(&self) -> Nanos {
+        Robot::period_ns(self.sim)
+    }
+
+    /// The simulated robot's schedule, over the wire too (the emulated controller cycles when
+    /// the simulated robot would).
+    fn next_due(&self) -> Option<Nanos> {
+        Robot::next_due(self.sim)
+    }
+
+    fn poll_state(&mut self, now: Nanos) -> Result<Option<RobotState>, DeviceSetError> {
+        match self.robot.as_deref_mut() {
+            None => Ok(Robot::poll_state(self.sim, now)?),
+            Some(link) => {
+                if !self.sim.robot_due(now) {
+                    return Ok(None);
+                }
+                self.sim.advance_robot_schedule();
+                Ok(link.cycle(self.sim, now)?)
+            }
+        }
+    }
+
+    fn command_joint_velocity(&mut self, now: Nanos, qd: &[f64; 6], hold_ns: Nanos) -> Result<(), DeviceSetError> {
+        match self.robot.as_deref_mut() {
+            None => Ok(self.sim.command_joint_velocity(now, qd, hold_ns)?),
+            Some(link) => Ok(link.command_joint_velocity(now, qd, hold_ns)?),
+        }
+    }
+
+    fn stop(&mut self, now: Nanos) -> Result<(), DeviceSetError> {
+        match self.robot.as_deref_mut() {
+            None => Ok(Robot::stop(self.sim, now)?),
+            Some(link) => Ok(link.stop(now)?),
+        }
+    }
+}
+
+impl Tracker for DeviceSet<'_> {
+    type Error = DeviceSetError;
+
+    fn next_due(&self) -> Option<Nanos> {
+        Tracker::next_due(self.sim)
+    }
+
+    fn poll_frame(&mut self, now: Nanos) -> Result<Option<TrackerSample>, DeviceSetError> {
+        Ok(self.sim.poll_frame(now)?)
+    }
+}
+
+impl Injector for DeviceSet<'_> {
+    type Error = DeviceSetError;
+
+    fn next_due(&self) -> Option<Nanos> {
+        Injector::next_due(self.sim)
+    }
+
+    fn poll_state(&mut self, now: Nanos) -> Result<Option<InjectorState>, DeviceSetError> {
+        Ok(Injector::poll_state(self.sim, now)?)
+    }
+
+    fn release_needle(&mut self, now: Nanos) -> Result<(), DeviceSetError> {
+        Ok(self.sim.release_needle(now)?)
+    }
+}
+
+impl Carm for DeviceSet<'_> {
+    type Error = DeviceSetError;
+
+    fn position(&mut self, now: Nanos, view: u8) -> Result<(), DeviceSetError> {
+        Ok(self.sim.position(now, view)?)
+    }
+
+    fn request_image(&mut self, now: Nanos, request: &ImageRequest) -> Result<(), DeviceSetError> {
+        Ok(self.sim.request_image(now, request)?)
+    }
+
+    fn next_due(&self) -> Option<Nanos> {
+        Carm::next_due(self.sim)
+    }
+
+    fn poll_image(&mut self, now: Nanos) -> Result<Option<XrayImage>, DeviceSetError> {
+        Ok(self.sim.poll_image(now)?)
+    }
+}
