@@ -245,10 +245,12 @@ struct SimulateArgs {
     /// in simulated images, about a minute), `truth` (the true chain) or a calibration file.
     #[arg(long, default_value = "simulate")]
     calibration: calibrate_cmd::CalibrationSpec,
-    /// Reach the robot over the wire: our RTDE driver on loopback TCP to the UR emulator, which
-    /// runs our uploaded URScript program and integrates the simulated OR's joints (the
-    /// controller's inputs are the in-process run's, bit for bit). The tracker, C-arm and
-    /// injector are still reached in-process.
+    /// Reach the robot and the tracker over the wire: our RTDE driver on loopback TCP to the UR
+    /// emulator, which runs our uploaded URScript program and integrates the simulated OR's
+    /// joints (the robot's states are the in-process run's, bit for bit), and our NDI Combined
+    /// API driver polling BX from the NDI emulator, which serves the simulated tracker's frames
+    /// (their poses rounded to BX's f32). The C-arm and the injector are still reached
+    /// in-process.
     #[arg(long)]
     over_wire: bool,
 }
@@ -669,8 +671,13 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
         };
         let cfg = scenario.scenario_config().clone();
         if args.over_wire {
-            match foramen_emulators::wire::WireRobot::start(scenario.period()) {
-                Ok(link) => scenario.robot_link = Some(Box::new(link)),
+            let links = foramen_emulators::wire::WireRobot::start(scenario.period())
+                .and_then(|r| foramen_emulators::wire::WireTracker::start(&cfg).map(|t| (r, t)));
+            match links {
+                Ok((robot, tracker)) => {
+                    scenario.robot_link = Some(Box::new(robot));
+                    scenario.tracker_link = Some(Box::new(tracker));
+                }
                 Err(e) => {
                     eprintln!("error: --over-wire: {e}");
                     return ExitCode::FAILURE;
@@ -693,8 +700,14 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
                     format!("simulated {:?}", cfg.robot)
                 },
             );
-            meta.devices
-                .insert("tracker".into(), "simulated optical tracker".into());
+            meta.devices.insert(
+                "tracker".into(),
+                if args.over_wire {
+                    "simulated optical tracker over the NDI Combined API to the NDI emulator (loopback)".into()
+                } else {
+                    "simulated optical tracker".into()
+                },
+            );
             // Pacing changes only the wall-clock speed, never an input: leave it out so that a
             // paced and an unpaced run of one seed give identical files.
             meta.extra.insert(
@@ -734,6 +747,9 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
         print_report(&outcome, elapsed.as_secs_f64());
         if let Some(link) = &scenario.robot_link {
             outln!("robot over the wire: {}", link.describe());
+        }
+        if let Some(link) = &scenario.tracker_link {
+            outln!("tracker over the wire: {}", link.describe());
         }
         outln!(
             "{}",

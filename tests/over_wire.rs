@@ -1,16 +1,37 @@
 //! `foramen simulate --over-wire` (issue 8): the procedure's robot reached through our RTDE
 //! driver on loopback TCP, the UR emulator running our uploaded URScript program and
-//! integrating the simulated OR's joints. The controller must receive exactly what it receives
-//! in-process (RTDE carries IEEE-754 doubles as they are, and the loop keeps the clock), for
-//! the default procedure, the 500 Hz UR10e and every fault scenario; a link that fails mid-run
-//! leaves the robot's stream stale and the controller holding, with the error recorded.
+//! integrating the simulated OR's joints; and its tracker through our NDI Combined API driver
+//! polling BX from the NDI emulator serving the simulated tracker's frames.
+//!
+//! Over RTDE the controller must receive exactly what it receives in-process (RTDE carries
+//! IEEE-754 doubles as they are, and the loop keeps the clock), for the default procedure, the
+//! 500 Hz UR10e and every fault scenario. Over BX the frames keep their times and numbers and
+//! their poses are rounded to f32, and the procedure comes out the same to a micrometre. A link
+//! that fails mid-run leaves its stream stale and the controller holding, with the error
+//! recorded, until the link reconnects and the procedure completes.
 
 use foramen_controller::PhaseKind;
 use foramen_controller::event::{Event, Input};
 use foramen_controller::kinematics::RobotModel;
 use foramen_controller::output::Hazard;
-use foramen_emulators::wire::WireRobot;
+use foramen_emulators::wire::{WireRobot, WireTracker};
 use foramen_sim::{FaultScenario, RunOutcome, Scenario, ScenarioConfig};
+
+/// Runs `cfg` with the robot and the tracker over the wire (the tracker's link optionally
+/// dropped after a frame).
+fn run_both(cfg: &ScenarioConfig, drop_tracker_at: Option<u64>) -> (Scenario, RunOutcome) {
+    let mut sc = Scenario::new(cfg.clone());
+    sc.robot_link = Some(Box::new(
+        WireRobot::start(sc.period()).expect("the robot's link starts"),
+    ));
+    let mut t = WireTracker::start(cfg).expect("the tracker's link starts");
+    if let Some(n) = drop_tracker_at {
+        t = t.dropping_connection_at_frame(n);
+    }
+    sc.tracker_link = Some(Box::new(t));
+    let o = sc.run();
+    (sc, o)
+}
 
 /// Runs `cfg` in-process, or with the robot over the wire (optionally dropping the link at a
 /// cycle); returns the scenario after the run, the outcome, and the link's cycle count.
@@ -175,6 +196,114 @@ fn foramen_simulate_over_the_wire_reports_the_link_and_its_log_replays_bit_exact
         .find(|l| l.starts_with("robot over the wire: UR RTDE over loopback TCP"))
         .unwrap_or_else(|| panic!("no link line in\n{stdout}"));
     assert!(line.contains("0 link failures"), "{line}");
+    let line = stdout
+        .lines()
+        .find(|l| l.starts_with("tracker over the wire: NDI Combined API over loopback TCP"))
+        .unwrap_or_else(|| panic!("no tracker link line in\n{stdout}"));
+    assert!(line.contains("0 link failures"), "{line}");
     assert!(stdout.contains("replay: BIT-EXACT"), "{stdout}");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn tracker_samples(sc: &Scenario) -> Vec<(u64, foramen_controller::event::TrackerSample)> {
+    sc.inputs
+        .iter()
+        .filter_map(|(t, i)| match i {
+            Input::Event(Event::Tracker(s)) => Some((*t, s.clone())),
+            _ => None,
+        })
+        .collect()
+}
+
+#[test]
+fn the_tracker_over_the_wire_delivers_the_simulated_frames_rounded_to_f32() {
+    let cfg = ScenarioConfig::default();
+    let (a, oa, _) = run(&cfg, false, None);
+    let (b, ob) = run_both(&cfg, None);
+    assert!(b.device_errors.is_empty(), "{:?}", b.device_errors);
+    let (ta, tb) = (tracker_samples(&a), tracker_samples(&b));
+    assert!(ta.len() > 10_000, "{} frames", ta.len());
+    assert_eq!(ta.len(), tb.len(), "one BX frame per simulated frame");
+    assert_eq!(b.tracker_link.as_ref().map(|l| l.frames()), Some(tb.len() as u64));
+    let mut worst = 0.0f64;
+    for ((na, sa), (nb, sb)) in ta.iter().zip(&tb) {
+        assert_eq!(
+            (na, sa.time_ns, sa.frame),
+            (nb, sb.time_ns, sb.frame),
+            "arrival, stamp, frame"
+        );
+        for (pa, pb) in [
+            (
+                sa.device_marker.as_ref().map(|p| p.translation),
+                sb.device_marker.as_ref().map(|p| p.translation),
+            ),
+            (
+                sa.patient_marker.as_ref().map(|p| p.translation),
+                sb.patient_marker.as_ref().map(|p| p.translation),
+            ),
+        ] {
+            let (Some(pa), Some(pb)) = (pa, pb) else {
+                assert_eq!(pa.is_some(), pb.is_some(), "visibility at frame {}", sa.frame);
+                continue;
+            };
+            for k in 0..3 {
+                let d = (pa[k] - pb[k]).abs();
+                // f32 has 24 bits: 2^-13 mm at 1–2 m, plus the closed loop's echo of it.
+                assert!(d < 1e-3, "frame {}: {pa:?} vs {pb:?}", sa.frame);
+                worst = worst.max(d);
+            }
+        }
+    }
+    assert!(worst > 0.0, "BX's f32 rounding shows");
+    assert_eq!(oa.final_phase, ob.final_phase);
+    assert_eq!(oa.targets.len(), ob.targets.len());
+    for (x, y) in oa.targets.iter().zip(&ob.targets) {
+        assert!((x.tip_error_mm - y.tip_error_mm).abs() < 1e-3, "{x:?} vs {y:?}");
+        assert_eq!(x.in_zone, y.in_zone);
+    }
+}
+
+#[test]
+fn a_tracker_link_dropped_mid_run_holds_the_controller_then_reconnects() {
+    let cfg = ScenarioConfig::default();
+    let (sc, o) = run_both(&cfg, Some(3_000));
+    let errs: Vec<_> = sc.device_errors.iter().filter(|e| e.1 == "tracker").collect();
+    assert!(!errs.is_empty(), "the link's failure is recorded");
+    assert!(
+        errs.iter()
+            .all(|e| e.2.contains("tracker over the wire") && e.2.contains("Disconnected")),
+        "{errs:?}"
+    );
+    assert_eq!(
+        errs.len(),
+        60,
+        "one refused frame per frame until the reconnection: {errs:?}"
+    );
+    let d = sc.tracker_link.as_ref().expect("linked").describe();
+    assert!(d.contains("1 link failures, 1 reconnections"), "{d}");
+    let t_drop = errs[0].0;
+    assert!(
+        o.guard_events
+            .iter()
+            .any(|(t, h, ..)| *h == Hazard::H5Stale && *t >= t_drop),
+        "the stale tracker stream is a hold: {:?}",
+        o.guard_events
+    );
+    // The frame numbers go on across the reconnection.
+    let frames: Vec<u32> = tracker_samples(&sc).iter().map(|(_, s)| s.frame).collect();
+    assert!(frames.windows(2).all(|w| w[1] > w[0]), "increasing frame numbers");
+    assert_eq!(
+        o.final_phase,
+        PhaseKind::Done,
+        "the operator resumes once the tracker is back: {:?} {:?} {:?}",
+        o.guard_events,
+        o.transitions,
+        o.operator
+    );
+    assert_eq!(o.targets.len(), sc.plan().targets.len());
+    assert!(o.targets.iter().all(|t| t.in_zone), "{:?}", o.targets);
+    assert!(
+        !o.moved_while_stale,
+        "the robot did not move while the tracker was stale"
+    );
 }

@@ -205,6 +205,21 @@ struct Shared {
     volume: MeasurementVolume,
 }
 
+impl Shared {
+    fn new(cfg: &NdiEmulatorConfig) -> Self {
+        Self {
+            device: Mutex::new(Device::default()),
+            model: Mutex::new(Model::default()),
+            faults: Mutex::new(NdiFaults::default()),
+            stop: AtomicBool::new(false),
+            commands: Mutex::new(Vec::new()),
+            rms: cfg.scenario.tracker_noise_mm as f32,
+            roles: cfg.roles.clone(),
+            volume: cfg.volume,
+        }
+    }
+}
+
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     // A panicked connection thread must not take the emulator down with it.
     m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
@@ -217,6 +232,8 @@ pub struct NdiEmulator {
     model_tx: Mutex<Sender<ModelCmd>>,
     threads: Arc<Mutex<Vec<JoinHandle<()>>>>,
     main: Vec<JoinHandle<()>>,
+    /// Frames kept ([`NdiEmulatorConfig::history`]).
+    history: usize,
 }
 
 impl NdiEmulator {
@@ -243,16 +260,8 @@ impl NdiEmulator {
         let listener = TcpListener::bind(addr)?;
         listener.set_nonblocking(true)?;
         let addr = listener.local_addr()?;
-        let shared = Arc::new(Shared {
-            device: Mutex::new(Device::default()),
-            model: Mutex::new(Model::default()),
-            faults: Mutex::new(NdiFaults::default()),
-            stop: AtomicBool::new(false),
-            commands: Mutex::new(Vec::new()),
-            rms: cfg.scenario.tracker_noise_mm as f32,
-            roles: cfg.roles.clone(),
-            volume: cfg.volume,
-        });
+        let history = cfg.history;
+        let shared = Arc::new(Shared::new(&cfg));
         let (tx, rx) = mpsc::channel();
         let (ready_tx, ready_rx) = mpsc::channel();
         let s = Arc::clone(&shared);
@@ -276,7 +285,51 @@ impl NdiEmulator {
             model_tx: Mutex::new(tx),
             threads,
             main: vec![model, accept],
+            history: history.max(1),
         })
+    }
+
+    /// Starts the TCP server on `addr` with no model thread and no clock of its own: its
+    /// frames are the ones the caller [`publish`](Self::publish)es, one per tracker frame of
+    /// the caller's clock (the simulated OR's tracker, so that the procedure over the wire has
+    /// one world and stays deterministic). No frame exists before the first publish.
+    ///
+    /// # Errors
+    /// Binding the listener, or the accept thread that failed to start.
+    pub fn start_stepped(addr: SocketAddr, cfg: &NdiEmulatorConfig) -> io::Result<Self> {
+        let listener = TcpListener::bind(addr)?;
+        listener.set_nonblocking(true)?;
+        let addr = listener.local_addr()?;
+        let shared = Arc::new(Shared::new(cfg));
+        let (tx, _rx) = mpsc::channel();
+        let threads = Arc::new(Mutex::new(Vec::new()));
+        let s = Arc::clone(&shared);
+        let t = Arc::clone(&threads);
+        let accept = std::thread::Builder::new()
+            .name("ndi-accept".into())
+            .spawn(move || accept_loop(&listener, &s, &t))?;
+        Ok(Self {
+            shared,
+            addr,
+            model_tx: Mutex::new(tx),
+            threads,
+            main: vec![accept],
+            history: cfg.history.max(1),
+        })
+    }
+
+    /// Publishes the next frame of a stepped emulator ([`start_stepped`](Self::start_stepped)):
+    /// `sample` (the caller's measurement: its markers, `None` for one the tracker does not
+    /// see) becomes the newest frame, one model tick after the last; returns the tick. A
+    /// `BX` from then on reports it (its frame number counts ticks since `TSTART:80`).
+    pub fn publish(&self, sample: TrackerSample) -> u64 {
+        let mut m = lock(&self.shared.model);
+        let tick = m.history.back().map_or(0, |(t, _)| *t) + 1;
+        m.history.push_back((tick, sample));
+        while m.history.len() > self.history {
+            m.history.pop_front();
+        }
+        tick
     }
 
     /// The address the TCP server listens on.

@@ -1,7 +1,11 @@
-//! The simulated procedure's robot over the wire: our RTDE driver ([`UrRobot`] on a loopback
-//! TCP socket) talking to a stepped UR emulator ([`UrEmulator::start_stepped`]) that runs our
-//! uploaded `foramen_speedj` program and integrates the simulated OR's joints, so that
-//! `foramen simulate --over-wire` drives the procedure through the real protocol bytes.
+//! The simulated procedure's devices over the wire, so that `foramen simulate --over-wire`
+//! drives the procedure through the real protocol bytes:
+//! * the robot ([`WireRobot`]): our RTDE driver ([`UrRobot`] on a loopback TCP socket) talking
+//!   to a stepped UR emulator ([`UrEmulator::start_stepped`]) that runs our uploaded
+//!   `foramen_speedj` program and integrates the simulated OR's joints;
+//! * the tracker ([`WireTracker`]): our Combined API driver ([`NdiTracker`] over TCP, as to a
+//!   Polaris Vega) polling `BX` from a stepped NDI emulator
+//!   ([`NdiEmulator::start_stepped`]) that serves the simulated OR's tracker frames.
 //!
 //! Each controller cycle ([`RobotLink::cycle`]) the emulator waits for every register write
 //! the host has made, runs the program's cycle on them, integrates the scenario's joints once
@@ -11,20 +15,26 @@
 //! the controller receives over the wire are the ones the in-process simulation gives, bit for
 //! bit (`tests/over_wire.rs` proves it on whole procedures).
 //!
-//! When the link fails (a dropped connection, a timeout, malformed bytes) the robot runs on
-//! without its host (the program's `speedj` hold and watchdog stop it), every cycle reports
-//! the link down (the controller sees a stale robot stream and holds), and every
-//! [`RECONNECT_EVERY_CYCLES`] cycles the link reconnects: a new RTDE session and, if the
-//! watchdog stopped the program meanwhile, the program uploaded again.
+//! When a link fails (a dropped connection, a timeout, malformed bytes) every cycle or frame
+//! reports it down with the driver's `ErrorKind` (the controller sees a stale stream and
+//! holds) and it reconnects after a second: the robot runs on without its host (the program's
+//! `speedj` hold and watchdog stop it) and every [`RECONNECT_EVERY_CYCLES`] cycles the link
+//! opens a new RTDE session and, if the watchdog stopped the program meanwhile, uploads it
+//! again; the tracker goes on measuring and every [`TRACKER_RECONNECT_EVERY_FRAMES`] frames
+//! the link re-attaches to it (its tools are still loaded and enabled: `TSTOP`, `PHSR:04`,
+//! `TSTART` without a frame reset, so frame numbers go on).
 
 use std::net::TcpStream;
 use std::time::{Duration, Instant};
 
-use foramen_controller::event::RobotState;
+use foramen_controller::event::{RobotState, TrackerSample};
+use foramen_drivers::ndi::codec::Priority;
+use foramen_drivers::ndi::{NdiConfig, NdiTracker, ToolRole, connect_tcp};
 use foramen_drivers::ur::{UrConfig, UrRobot, connect, upload_script};
-use foramen_drivers::{DeviceError, ErrorKind, Nanos, Robot};
-use foramen_sim::{LinkError, RobotLink, SimDevices};
+use foramen_drivers::{DeviceError, ErrorKind, Nanos, Robot, Tracker};
+use foramen_sim::{LinkError, RobotLink, ScenarioConfig, SimDevices, TrackerLink};
 
+use crate::ndi::{NdiEmulator, NdiEmulatorConfig};
 use crate::ur::{StepError, UrEmulator, UrEmulatorConfig};
 
 /// How long the link waits for a write to be applied, a package to arrive or the program to
@@ -72,6 +82,14 @@ impl std::fmt::Debug for WireRobot {
 fn link_error(kind: ErrorKind, message: String) -> LinkError {
     LinkError {
         device: "robot",
+        kind,
+        message,
+    }
+}
+
+fn tracker_error(kind: ErrorKind, message: String) -> LinkError {
+    LinkError {
+        device: "tracker",
         kind,
         message,
     }
@@ -308,5 +326,228 @@ impl RobotLink for WireRobot {
         };
         let r = Robot::stop(&mut s.driver, now);
         r.map_err(|e| self.fail(from_driver("writing stop", &e)))
+    }
+}
+
+/// Frames between reconnection attempts while the tracker's link is down (1 s at 60 Hz).
+pub const TRACKER_RECONNECT_EVERY_FRAMES: u64 = 60;
+
+/// The tool definition loaded for a role (`PVWR`): the emulator, like a real tracker with
+/// passive tools, takes any definition of at most 1024 bytes; a real system loads the
+/// marker's `.rom` file from its manufacturer.
+fn tool_definition(role: ToolRole) -> Vec<u8> {
+    let name: &[u8] = match role {
+        ToolRole::DeviceMarker => b"foramen injection-device marker (passive, 4 spheres)",
+        ToolRole::PatientRef => b"foramen patient reference (passive, 4 spheres)",
+    };
+    let mut rom = vec![0u8; 752];
+    rom[..name.len()].copy_from_slice(name);
+    rom
+}
+
+/// The tracker over the NDI Combined API to a stepped NDI emulator on loopback (see the
+/// module docs).
+///
+/// Each frame the simulated tracker measures is published to the emulator when it arrives
+/// (after the tracker's latency) and polled with one `BX`; the driver stamps it from its frame
+/// number (60 Hz frames since `TSTART:80`) and the fastest arrival seen, less the tracker's
+/// configured latency, which gives back the measurement time exactly. BX carries the poses as
+/// IEEE-754 single floats, so the controller sees the simulated markers rounded to `f32`
+/// (about 0.1 µm at 1.5 m), the one difference from the in-process run.
+pub struct WireTracker {
+    emu: NdiEmulator,
+    config: NdiConfig,
+    driver: Option<NdiTracker<TcpStream>>,
+    /// The tools' handles (device marker, patient reference).
+    handles: [u8; 2],
+    frames: u64,
+    down_since: Option<u64>,
+    down_why: String,
+    failures: u64,
+    reconnects: u64,
+    /// Fault: the link is dropped after this frame.
+    drop_at: Option<u64>,
+}
+
+impl std::fmt::Debug for WireTracker {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("WireTracker")
+            .field("addr", &self.emu.local_addr())
+            .field("frames", &self.frames)
+            .field("down_since", &self.down_since)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Connects a driver to `emu` and sets it up as a host does with a Vega: `INIT`, free stale
+/// handles, the two passive tools (`PHRQ`, `PVWR` × 16, `PINIT`, `PENA`), `TSTART:80` (frame
+/// numbers from 0); returns the driver and the tools' handles (device marker, patient).
+fn open_tracker(emu: &NdiEmulator, config: NdiConfig) -> Result<(NdiTracker<TcpStream>, [u8; 2]), LinkError> {
+    let mut d = connect_tracker(emu, config)?;
+    let set_up = |d: &mut NdiTracker<TcpStream>| -> Result<[u8; 2], foramen_drivers::ndi::NdiError> {
+        d.init()?;
+        d.free_stale_handles()?;
+        let dev = d.load_tool(&tool_definition(ToolRole::DeviceMarker), Priority::Dynamic)?;
+        let pat = d.load_tool(&tool_definition(ToolRole::PatientRef), Priority::Static)?;
+        d.assign(ToolRole::DeviceMarker, dev);
+        d.assign(ToolRole::PatientRef, pat);
+        d.start_tracking(true)?;
+        Ok([dev, pat])
+    };
+    let handles = set_up(&mut d).map_err(|e| tracker_error(e.kind(), format!("set-up: {e}")))?;
+    Ok((d, handles))
+}
+
+fn connect_tracker(emu: &NdiEmulator, config: NdiConfig) -> Result<NdiTracker<TcpStream>, LinkError> {
+    let stream = connect_tcp(emu.local_addr(), LINK_TIMEOUT)
+        .map_err(|e| tracker_error(ErrorKind::Disconnected, format!("connecting to the Combined API: {e}")))?;
+    Ok(NdiTracker::new(stream, config))
+}
+
+/// Re-attaches to a tracker that kept its tools after the host's connection dropped:
+/// `TSTOP`, `PHSR:04` (both tools still enabled), `TSTART` without a frame reset, so the
+/// frame numbers go on and the controller never sees one go back.
+fn reattach_tracker(
+    emu: &NdiEmulator,
+    config: NdiConfig,
+    [dev, pat]: [u8; 2],
+) -> Result<NdiTracker<TcpStream>, LinkError> {
+    let mut d = connect_tracker(emu, config)?;
+    let attach = |d: &mut NdiTracker<TcpStream>| -> Result<bool, foramen_drivers::ndi::NdiError> {
+        d.stop_tracking()?;
+        let enabled = d.port_handles(0x04)?;
+        if !(enabled.iter().any(|h| h.handle == dev) && enabled.iter().any(|h| h.handle == pat)) {
+            return Ok(false);
+        }
+        d.assign(ToolRole::DeviceMarker, dev);
+        d.assign(ToolRole::PatientRef, pat);
+        d.start_tracking(false)?;
+        Ok(true)
+    };
+    match attach(&mut d) {
+        Ok(true) => Ok(d),
+        Ok(false) => Err(tracker_error(
+            ErrorKind::Refused,
+            format!("re-attaching: tools {dev:02X} and {pat:02X} are no longer enabled"),
+        )),
+        Err(e) => Err(tracker_error(e.kind(), format!("re-attaching: {e}"))),
+    }
+}
+
+impl WireTracker {
+    /// Starts a stepped NDI emulator on `127.0.0.1` (a port picked by the OS) for the tracker
+    /// of `cfg` (its frame rate, noise and latency), connects our driver and sets it up.
+    ///
+    /// # Errors
+    /// A port that cannot be bound, a frame rate that is not a whole number of Hz, or a refused
+    /// set-up command.
+    pub fn start(cfg: &ScenarioConfig) -> Result<Self, LinkError> {
+        let rate = cfg.tracker_rate_hz;
+        if !(rate.is_finite() && rate >= 1.0 && rate.fract() == 0.0 && rate <= 1000.0) {
+            return Err(tracker_error(
+                ErrorKind::Refused,
+                format!("tracker_rate_hz {rate}: a Combined API tracker counts frames at a whole 1–1000 Hz"),
+            ));
+        }
+        let emu = NdiEmulator::start_stepped(
+            std::net::SocketAddr::from(([127, 0, 0, 1], 0)),
+            &NdiEmulatorConfig {
+                scenario: cfg.clone(),
+                ..NdiEmulatorConfig::default()
+            },
+        )
+        .map_err(|e| tracker_error(ErrorKind::Disconnected, format!("starting the NDI emulator: {e}")))?;
+        let config = NdiConfig {
+            reply_timeout: LINK_TIMEOUT,
+            frame_rate_hz: rate as u32,
+            latency_ns: cfg.tracker_latency_ns,
+            ..NdiConfig::default()
+        };
+        let (driver, handles) = open_tracker(&emu, config)?;
+        Ok(Self {
+            emu,
+            config,
+            driver: Some(driver),
+            handles,
+            frames: 0,
+            down_since: None,
+            down_why: String::new(),
+            failures: 0,
+            reconnects: 0,
+            drop_at: None,
+        })
+    }
+
+    /// Fault: the connection is closed right after frame `n` (1-based) has been read; the
+    /// link then reconnects as after any failure.
+    #[must_use]
+    pub fn dropping_connection_at_frame(mut self, n: u64) -> Self {
+        self.drop_at = Some(n);
+        self
+    }
+
+    /// The emulator.
+    #[must_use]
+    pub fn emulator(&self) -> &NdiEmulator {
+        &self.emu
+    }
+
+    fn fail(&mut self, e: LinkError) -> LinkError {
+        if let Some(d) = self.driver.take() {
+            let _ = d.transport().shutdown(std::net::Shutdown::Both);
+        }
+        self.down_since = Some(self.frames);
+        self.down_why = e.to_string();
+        self.failures += 1;
+        e
+    }
+}
+
+impl TrackerLink for WireTracker {
+    fn describe(&self) -> String {
+        format!(
+            "NDI Combined API over loopback TCP to the NDI emulator ({}): {} frames, {} commands, \
+             {} link failures, {} reconnections",
+            self.emu.local_addr(),
+            self.frames,
+            self.emu.commands_seen().len(),
+            self.failures,
+            self.reconnects
+        )
+    }
+
+    fn frames(&self) -> u64 {
+        self.frames
+    }
+
+    fn deliver(&mut self, measured: TrackerSample, now: Nanos) -> Result<Option<TrackerSample>, LinkError> {
+        self.frames += 1;
+        self.emu.publish(measured);
+        let Some(driver) = self.driver.as_mut() else {
+            let since = self.down_since.unwrap_or(self.frames);
+            let down = tracker_error(
+                ErrorKind::Disconnected,
+                format!("link down since frame {since} ({})", self.down_why),
+            );
+            if (self.frames - since).is_multiple_of(TRACKER_RECONNECT_EVERY_FRAMES)
+                && let Ok(d) = reattach_tracker(&self.emu, self.config, self.handles)
+            {
+                self.driver = Some(d);
+                self.down_since = None;
+                self.reconnects += 1;
+            }
+            return Err(down);
+        };
+        let r = driver
+            .poll_frame(now)
+            .map_err(|e| tracker_error(e.kind(), format!("BX: {e}")));
+        if self.drop_at == Some(self.frames) {
+            let _ = self.fail(tracker_error(
+                ErrorKind::Disconnected,
+                format!("the connection closed after frame {} (fault)", self.frames),
+            ));
+            return r;
+        }
+        r.map_err(|e| self.fail(e))
     }
 }

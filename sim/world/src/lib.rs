@@ -26,6 +26,6 @@ pub mod world;
 pub use world::{
     DeviceSet, DeviceSetError, ErrorBudget, ExpectedEnd, Fault, FaultRecord, FaultScenario, FaultState, Faulty, Input,
     LinkError, ObjectError, Observations, OperatingRoom, OrSettings, RegistrationReport, RegistrationSource,
-    RelativeOffset, RobotLink, RunOutcome, Scenario, ScenarioConfig, SimDevices, StepSink, TargetOutcome, TrueChain,
-    true_chain,
+    RelativeOffset, RobotLink, RunOutcome, Scenario, ScenarioConfig, SimDevices, StepSink, TargetOutcome, TrackerLink,
+    TrueChain, true_chain,
 };

@@ -27,7 +27,7 @@ mod or;
 pub use breathing::Breathing;
 pub use devices::SimDevices;
 pub use faults::{FaultRecord, FaultState, Faulty};
-pub use link::{DeviceSet, DeviceSetError, LinkError, RobotLink};
+pub use link::{DeviceSet, DeviceSetError, LinkError, RobotLink, TrackerLink};
 pub use needle::NeedleDeflection;
 pub use or::{ObjectError, Observations, OperatingRoom, OrSettings, RegistrationReport, RelativeOffset};
 
@@ -571,6 +571,9 @@ pub struct Scenario {
     /// reaches the robot through it, and its emulated controller integrates these devices'
     /// joints; `None`: the simulated robot directly.
     pub robot_link: Option<Box<dyn RobotLink>>,
+    /// The tracker over the wire (its protocol driver and emulator), if set: the simulated
+    /// tracker's frames then reach the loop through it; `None`: directly.
+    pub tracker_link: Option<Box<dyn TrackerLink>>,
 }
 
 /// Observer of every controller step: the procedure recorder implements it. `input` is called
@@ -761,6 +764,7 @@ impl Scenario {
             traces: Vec::new(),
             sink: None,
             robot_link: None,
+            tracker_link: None,
         }
     }
 
@@ -809,6 +813,7 @@ impl Scenario {
             inner: DeviceSet {
                 sim: &mut self.dev,
                 robot: self.robot_link.as_deref_mut(),
+                tracker: self.tracker_link.as_deref_mut(),
             },
             state: &mut self.faults,
         }

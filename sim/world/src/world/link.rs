@@ -65,6 +65,24 @@ pub trait RobotLink: Send {
     fn stop(&mut self, now: Nanos) -> Result<(), LinkError>;
 }
 
+/// A tracker reached through its wire protocol (a driver connected to an emulator) that
+/// serves the simulated OR's measurements.
+pub trait TrackerLink: Send {
+    /// One line for the report: the protocol, the address and the link's counters.
+    fn describe(&self) -> String;
+
+    /// The frames delivered over the link so far.
+    fn frames(&self) -> u64;
+
+    /// Delivers the frame the simulated tracker `measured` (its markers, its noise, its
+    /// measurement time) and that arrives at `now`: the emulator serves it as its newest
+    /// frame and the driver polls it; returns what the driver read.
+    ///
+    /// # Errors
+    /// The driver's or the emulator's error (the runtime treats the tracker's stream as stale).
+    fn deliver(&mut self, measured: TrackerSample, now: Nanos) -> Result<Option<TrackerSample>, LinkError>;
+}
+
 /// The error of a [`DeviceSet`]: a simulated device's or a linked one's.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum DeviceSetError {
@@ -85,19 +103,25 @@ impl DeviceError for DeviceSetError {
     }
 }
 
-/// The devices the scenario loop reaches: the simulated ones, with the robot through its
-/// [`RobotLink`] when one is set.
+/// The devices the scenario loop reaches: the simulated ones, with the robot and the tracker
+/// through their links when set.
 pub struct DeviceSet<'a> {
     /// The simulated devices (and the physics every link integrates).
     pub sim: &'a mut SimDevices,
     /// The robot over the wire, if set.
     pub robot: Option<&'a mut (dyn RobotLink + 'static)>,
+    /// The tracker over the wire, if set.
+    pub tracker: Option<&'a mut (dyn TrackerLink + 'static)>,
 }
 
 impl<'a> DeviceSet<'a> {
     /// The simulated devices only.
     pub fn simulated(sim: &'a mut SimDevices) -> Self {
-        Self { sim, robot: None }
+        Self {
+            sim,
+            robot: None,
+            tracker: None,
+        }
     }
 }
 
@@ -149,8 +173,15 @@ impl Tracker for DeviceSet<'_> {
         Tracker::next_due(self.sim)
     }
 
+    /// The simulated tracker's frame due now, through the tracker's link when one is set.
     fn poll_frame(&mut self, now: Nanos) -> Result<Option<TrackerSample>, DeviceSetError> {
-        Ok(self.sim.poll_frame(now)?)
+        let Some(measured) = self.sim.poll_frame(now)? else {
+            return Ok(None);
+        };
+        match self.tracker.as_deref_mut() {
+            None => Ok(Some(measured)),
+            Some(link) => Ok(link.deliver(measured, now)?),
+        }
     }
 }
 
