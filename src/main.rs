@@ -245,12 +245,13 @@ struct SimulateArgs {
     /// in simulated images, about a minute), `truth` (the true chain) or a calibration file.
     #[arg(long, default_value = "simulate")]
     calibration: calibrate_cmd::CalibrationSpec,
-    /// Reach the robot and the tracker over the wire: our RTDE driver on loopback TCP to the UR
-    /// emulator, which runs our uploaded URScript program and integrates the simulated OR's
-    /// joints (the robot's states are the in-process run's, bit for bit), and our NDI Combined
-    /// API driver polling BX from the NDI emulator, which serves the simulated tracker's frames
-    /// (their poses rounded to BX's f32). The C-arm and the injector are still reached
-    /// in-process.
+    /// Reach the robot, the tracker and the C-arm over the wire: our RTDE driver on loopback
+    /// TCP to the UR emulator, which runs our uploaded URScript program and integrates the
+    /// simulated OR's joints (the robot's states are the in-process run's, bit for bit); our NDI
+    /// Combined API driver polling BX from the NDI emulator, which serves the simulated
+    /// tracker's frames (their poses rounded to BX's f32); and the C-arm emulator pushing each
+    /// image by DICOM C-STORE to our Storage SCP (the registration works on the pixels it
+    /// decodes). The injector, which has no wire protocol, is reached in-process.
     #[arg(long)]
     over_wire: bool,
 }
@@ -671,12 +672,25 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
         };
         let cfg = scenario.scenario_config().clone();
         if args.over_wire {
-            let links = foramen_emulators::wire::WireRobot::start(scenario.period())
-                .and_then(|r| foramen_emulators::wire::WireTracker::start(&cfg).map(|t| (r, t)));
+            // With the perfect registration the simulated OR renders nothing: the C-arm emulator
+            // then pushes its own small phantom for each image.
+            let carm_settings = scenario.operating_room().map_or_else(
+                || foramen_sim::carm::CarmSettings {
+                    detector_scale: 0.0625,
+                    ..foramen_sim::carm::CarmSettings::default()
+                },
+                |o| o.settings().carm.clone(),
+            );
+            let links = foramen_emulators::wire::WireRobot::start(scenario.period()).and_then(|r| {
+                let t = foramen_emulators::wire::WireTracker::start(&cfg)?;
+                let c = foramen_emulators::wire::WireCarm::start(&carm_settings)?;
+                Ok((r, t, c))
+            });
             match links {
-                Ok((robot, tracker)) => {
+                Ok((robot, tracker, carm)) => {
                     scenario.robot_link = Some(Box::new(robot));
                     scenario.tracker_link = Some(Box::new(tracker));
+                    scenario.carm_link = Some(Box::new(carm));
                 }
                 Err(e) => {
                     eprintln!("error: --over-wire: {e}");
@@ -750,6 +764,9 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
         }
         if let Some(link) = &scenario.tracker_link {
             outln!("tracker over the wire: {}", link.describe());
+        }
+        if let Some(link) = &scenario.carm_link {
+            outln!("C-arm over the wire: {}", link.describe());
         }
         outln!(
             "{}",

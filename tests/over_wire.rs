@@ -14,7 +14,8 @@ use foramen_controller::PhaseKind;
 use foramen_controller::event::{Event, Input};
 use foramen_controller::kinematics::RobotModel;
 use foramen_controller::output::Hazard;
-use foramen_emulators::wire::{WireRobot, WireTracker};
+use foramen_emulators::wire::{WireCarm, WireRobot, WireTracker};
+use foramen_sim::carm::CarmSettings;
 use foramen_sim::{FaultScenario, RunOutcome, Scenario, ScenarioConfig};
 
 /// Runs `cfg` with the robot and the tracker over the wire (the tracker's link optionally
@@ -196,6 +197,11 @@ fn foramen_simulate_over_the_wire_reports_the_link_and_its_log_replays_bit_exact
         .find(|l| l.starts_with("robot over the wire: UR RTDE over loopback TCP"))
         .unwrap_or_else(|| panic!("no link line in\n{stdout}"));
     assert!(line.contains("0 link failures"), "{line}");
+    let carm = stdout
+        .lines()
+        .find(|l| l.starts_with("C-arm over the wire: DICOM C-STORE over loopback TCP"))
+        .unwrap_or_else(|| panic!("no C-arm link line in\n{stdout}"));
+    assert!(carm.contains("12 images"), "{carm}");
     let line = stdout
         .lines()
         .find(|l| l.starts_with("tracker over the wire: NDI Combined API over loopback TCP"))
@@ -306,4 +312,90 @@ fn a_tracker_link_dropped_mid_run_holds_the_controller_then_reconnects() {
         !o.moved_while_stale,
         "the robot did not move while the tracker was stale"
     );
+}
+
+/// Runs `cfg` with the C-arm over DICOM (its phantom pushed for the perfect registration's
+/// unrendered images), optionally corrupting one push's geometry.
+fn run_carm(cfg: &ScenarioConfig, corrupt_push: Option<u64>) -> (Scenario, RunOutcome) {
+    let mut sc = Scenario::new(cfg.clone());
+    let mut c = WireCarm::start(&CarmSettings {
+        detector_scale: 0.0625,
+        ..CarmSettings::default()
+    })
+    .expect("the C-arm's link starts");
+    if let Some(n) = corrupt_push {
+        c = c.corrupting_geometry_of_push(n);
+    }
+    sc.carm_link = Some(Box::new(c));
+    let o = sc.run();
+    (sc, o)
+}
+
+fn images(sc: &Scenario) -> Vec<(u64, foramen_controller::event::ImageArrived)> {
+    sc.inputs
+        .iter()
+        .filter_map(|(t, i)| match i {
+            Input::Event(Event::Image(a)) => Some((*t, a.clone())),
+            _ => None,
+        })
+        .collect()
+}
+
+#[test]
+fn the_carm_over_dicom_answers_every_request_in_order_with_the_receivers_ids() {
+    for f in [None, Some(FaultScenario::LostImage)] {
+        let mut cfg = ScenarioConfig::default();
+        if let Some(f) = f {
+            f.apply(&mut cfg);
+        }
+        let (a, oa, _) = run(&cfg, false, None);
+        let (b, ob) = run_carm(&cfg, None);
+        assert!(b.device_errors.is_empty(), "{f:?}: {:?}", b.device_errors);
+        let (ia, ib) = (images(&a), images(&b));
+        assert!(ia.len() >= 12, "{f:?}: {} images", ia.len());
+        assert_eq!(ia.len(), ib.len(), "{f:?}");
+        for (k, ((ta, x), (tb, y))) in ia.iter().zip(&ib).enumerate() {
+            assert_eq!(
+                (ta, x.request_id, x.view, x.kind),
+                (tb, y.request_id, y.view, y.kind),
+                "{f:?}: image {k}"
+            );
+        }
+        // The receiver numbers the images it received itself, from 1 (a lost one included:
+        // it was pushed, and answered the request the fault then drops).
+        let ids: Vec<u32> = ib.iter().map(|(_, y)| y.image_id).collect();
+        assert!(ids.windows(2).all(|w| w[1] > w[0]) && ids[0] >= 1, "{f:?}: {ids:?}");
+        let link = b.carm_link.as_ref().expect("linked");
+        assert!(link.images() >= ib.len() as u64, "{f:?}");
+        assert_eq!(oa.final_phase, ob.final_phase, "{f:?}");
+        assert_eq!(ob.final_phase, cfg.expected_end().phase, "{f:?}");
+        assert_eq!(
+            oa.targets.iter().map(|t| t.tip_error_mm.to_bits()).collect::<Vec<_>>(),
+            ob.targets.iter().map(|t| t.tip_error_mm.to_bits()).collect::<Vec<_>>(),
+            "{f:?}: the images' ids change nothing downstream"
+        );
+    }
+}
+
+#[test]
+fn a_pushed_image_with_a_corrupt_geometry_tag_is_refused_lost_and_re_requested() {
+    let cfg = ScenarioConfig::default();
+    let (sc, o) = run_carm(&cfg, Some(3));
+    let errs: Vec<_> = sc.device_errors.iter().filter(|e| e.1 == "C-arm").collect();
+    assert_eq!(errs.len(), 1, "{:?}", sc.device_errors);
+    assert!(
+        errs[0].2.contains("C-arm over the wire")
+            && errs[0].2.contains("DistanceSourceToDetector")
+            && errs[0].2.contains("Protocol"),
+        "{errs:?}"
+    );
+    assert!(
+        o.guard_events
+            .iter()
+            .any(|(t, h, ..)| *h == Hazard::H5Stale && *t > errs[0].0),
+        "the missing image times out: {:?}",
+        o.guard_events
+    );
+    assert_eq!(o.final_phase, PhaseKind::Done, "{:?}", o.transitions);
+    assert!(o.targets.iter().all(|t| t.in_zone), "{:?}", o.targets);
 }

@@ -5,7 +5,11 @@
 //!   `foramen_speedj` program and integrates the simulated OR's joints;
 //! * the tracker ([`WireTracker`]): our Combined API driver ([`NdiTracker`] over TCP, as to a
 //!   Polaris Vega) polling `BX` from a stepped NDI emulator
-//!   ([`NdiEmulator::start_stepped`]) that serves the simulated OR's tracker frames.
+//!   ([`NdiEmulator::start_stepped`]) that serves the simulated OR's tracker frames;
+//! * the C-arm ([`WireCarm`]): the C-arm emulator ([`CarmEmulator`], a DICOM Storage SCU)
+//!   pushing each image the simulated OR takes, as an XA object, by C-STORE to our Storage SCP
+//!   ([`StorageScp`]), whose images answer the controller's requests through our push C-arm
+//!   driver ([`PushCarm`]); the registration then works on the pixels the SCP decoded.
 //!
 //! Each controller cycle ([`RobotLink::cycle`]) the emulator waits for every register write
 //! the host has made, runs the program's cycle on them, integrates the scenario's joints once
@@ -34,6 +38,13 @@ use foramen_drivers::ur::{UrConfig, UrRobot, connect, upload_script};
 use foramen_drivers::{DeviceError, ErrorKind, Nanos, Robot, Tracker};
 use foramen_sim::{LinkError, RobotLink, ScenarioConfig, SimDevices, TrackerLink};
 
+use foramen_drivers::dicom::push::{CarmPrompt, PushCarm};
+use foramen_drivers::dicom::scp::{ScpConfig, StorageScp};
+use foramen_drivers::{Carm, ImageRequest, XrayImage};
+use foramen_sim::CarmLink;
+use foramen_sim::carm::CarmSettings;
+
+use crate::carm::{CarmEmulator, CarmEmulatorConfig, SimCarm};
 use crate::ndi::{NdiEmulator, NdiEmulatorConfig};
 use crate::ur::{StepError, UrEmulator, UrEmulatorConfig};
 
@@ -550,4 +561,196 @@ impl TrackerLink for WireTracker {
         }
         r.map_err(|e| self.fail(e))
     }
+}
+
+fn carm_error(kind: ErrorKind, message: String) -> LinkError {
+    LinkError {
+        device: "C-arm",
+        kind,
+        message,
+    }
+}
+
+/// The C-arm over DICOM on loopback (see the module docs): our Storage SCP and push C-arm
+/// driver, and the C-arm emulator pushing the simulated OR's images to it.
+///
+/// The emulator pushes the image the simulated OR rendered (its 16-bit counts and detector
+/// geometry, with the view's positioner angle); a simulated OR that renders no image (a
+/// procedure with the perfect registration) has the emulator's own light phantom pushed in
+/// its place, so that every request is still answered over the wire. The driver answers the
+/// controller's requests in order with its own image ids.
+pub struct WireCarm {
+    scp: StorageScp,
+    receiver: PushCarm,
+    prompts: std::sync::mpsc::Receiver<CarmPrompt>,
+    emu: CarmEmulator<SimCarm>,
+    images: u64,
+    phantoms: u64,
+    prompts_seen: u64,
+    pushes: u64,
+    /// Fault: the push with this number (1-based) carries a corrupt geometry tag.
+    corrupt_push: Option<u64>,
+}
+
+impl std::fmt::Debug for WireCarm {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("WireCarm")
+            .field("scp", &self.scp.local_addr())
+            .field("images", &self.images)
+            .finish_non_exhaustive()
+    }
+}
+
+impl WireCarm {
+    /// Starts our Storage SCP on `127.0.0.1` (a port picked by the OS) and a C-arm emulator for
+    /// the simulated C-arm `settings` (its source–isocentre distance and view angles; its
+    /// detector for the phantom images).
+    ///
+    /// # Errors
+    /// The SCP's port cannot be bound.
+    pub fn start(settings: &CarmSettings) -> Result<Self, LinkError> {
+        let (tx, rx) = std::sync::mpsc::channel();
+        let scp = StorageScp::bind(
+            std::net::SocketAddr::from(([127, 0, 0, 1], 0)),
+            ScpConfig {
+                read_timeout: LINK_TIMEOUT,
+                ..ScpConfig::default()
+            },
+            tx,
+        )
+        .map_err(|e| carm_error(ErrorKind::Disconnected, format!("binding the Storage SCP: {e}")))?;
+        let (ptx, prx) = std::sync::mpsc::channel();
+        let config = CarmEmulatorConfig {
+            timeout: LINK_TIMEOUT,
+            ..CarmEmulatorConfig::for_settings(settings)
+        };
+        Ok(Self {
+            scp,
+            receiver: PushCarm::new(rx, ptx),
+            prompts: prx,
+            emu: CarmEmulator::new(SimCarm::new(settings.clone()), config),
+            images: 0,
+            phantoms: 0,
+            prompts_seen: 0,
+            pushes: 0,
+            corrupt_push: None,
+        })
+    }
+
+    /// Fault: push number `n` (1-based) is sent with `DistanceSourceToDetector` corrupted
+    /// ([`crate::carm::CarmFaults::corrupt_geometry`]): our SCP refuses it, and the request it
+    /// answered is lost.
+    #[must_use]
+    pub fn corrupting_geometry_of_push(mut self, n: u64) -> Self {
+        self.corrupt_push = Some(n);
+        self
+    }
+
+    /// The emulator (its fault switches).
+    pub fn emulator(&mut self) -> &mut CarmEmulator<SimCarm> {
+        &mut self.emu
+    }
+
+    fn drain_prompts(&mut self) {
+        while self.prompts.try_recv().is_ok() {
+            self.prompts_seen += 1;
+        }
+    }
+}
+
+impl CarmLink for WireCarm {
+    fn describe(&self) -> String {
+        format!(
+            "DICOM C-STORE over loopback TCP from the C-arm emulator to our Storage SCP ({}): {} images \
+             ({} of them the emulator's phantom), {} operator prompts, {} unsolicited",
+            self.scp.local_addr(),
+            self.images,
+            self.phantoms,
+            self.prompts_seen,
+            self.receiver.unsolicited()
+        )
+    }
+
+    fn images(&self) -> u64 {
+        self.images
+    }
+
+    fn position(&mut self, now: Nanos, view: u8) -> Result<(), LinkError> {
+        self.receiver
+            .position(now, view)
+            .map_err(|e| from_carm("prompting the position", &e))?;
+        self.emu
+            .position(now, view)
+            .map_err(|e| carm_error(ErrorKind::Other, format!("positioning the emulator: {e}")))?;
+        self.drain_prompts();
+        Ok(())
+    }
+
+    fn request_image(&mut self, now: Nanos, request: &ImageRequest) -> Result<(), LinkError> {
+        self.receiver
+            .request_image(now, request)
+            .map_err(|e| from_carm("opening the request", &e))?;
+        self.drain_prompts();
+        Ok(())
+    }
+
+    fn deliver(&mut self, taken: XrayImage, now: Nanos) -> Result<Option<XrayImage>, LinkError> {
+        let addr = self.scp.local_addr();
+        self.pushes += 1;
+        self.emu.faults.corrupt_geometry = self.corrupt_push == Some(self.pushes);
+        let pushed = match (&taken.pixels, &taken.geometry) {
+            (Some(pixels), Some(geometry)) => {
+                let angle = self
+                    .emu
+                    .config
+                    .view_angles_deg
+                    .get(usize::from(taken.arrived.view))
+                    .copied()
+                    .unwrap_or(0.0);
+                self.emu.push(pixels, geometry, (angle, 0.0), addr)
+            }
+            _ => {
+                self.phantoms += 1;
+                let request = ImageRequest {
+                    request_id: taken.arrived.request_id,
+                    view: taken.arrived.view,
+                    kind: taken.arrived.kind,
+                };
+                self.emu.acquire_and_push(now, &request, addr)
+            }
+        };
+        // A failed push is answered by the SCP's event (a refusal or a broken association),
+        // which the driver turns into its error below; only a push that never reached the SCP
+        // is the emulator's own error.
+        if let Err(e) = &pushed
+            && matches!(e, crate::carm::CarmEmulatorError::Associate { .. })
+        {
+            return Err(carm_error(ErrorKind::Disconnected, format!("pushing: {e}")));
+        }
+        let t0 = Instant::now();
+        loop {
+            match self.receiver.poll_image(now) {
+                Ok(Some(img)) => {
+                    self.images += 1;
+                    return Ok(Some(img));
+                }
+                Ok(None) if t0.elapsed() < LINK_TIMEOUT => std::thread::sleep(Duration::from_micros(200)),
+                Ok(None) => {
+                    return Err(carm_error(
+                        ErrorKind::Timeout,
+                        format!(
+                            "no image from the SCP within {LINK_TIMEOUT:?} of the push for request {} ({:?})",
+                            taken.arrived.request_id,
+                            pushed.err().map(|e| e.to_string())
+                        ),
+                    ));
+                }
+                Err(e) => return Err(from_carm("receiving", &e)),
+            }
+        }
+    }
+}
+
+fn from_carm<E: DeviceError>(what: &str, e: &E) -> LinkError {
+    carm_error(e.kind(), format!("{what}: {e}"))
 }

@@ -24,8 +24,8 @@ pub mod pipeline;
 pub mod world;
 
 pub use world::{
-    DeviceSet, DeviceSetError, ErrorBudget, ExpectedEnd, Fault, FaultRecord, FaultScenario, FaultState, Faulty, Input,
-    LinkError, ObjectError, Observations, OperatingRoom, OrSettings, RegistrationReport, RegistrationSource,
-    RelativeOffset, RobotLink, RunOutcome, Scenario, ScenarioConfig, SimDevices, StepSink, TargetOutcome, TrackerLink,
-    TrueChain, true_chain,
+    CarmLink, DeviceSet, DeviceSetError, ErrorBudget, ExpectedEnd, Fault, FaultRecord, FaultScenario, FaultState,
+    Faulty, Input, LinkError, ObjectError, Observations, OperatingRoom, OrSettings, RegistrationReport,
+    RegistrationSource, RelativeOffset, RobotLink, RunOutcome, Scenario, ScenarioConfig, SimDevices, StepSink,
+    TargetOutcome, TrackerLink, TrueChain, true_chain,
 };

@@ -27,7 +27,7 @@ mod or;
 pub use breathing::Breathing;
 pub use devices::SimDevices;
 pub use faults::{FaultRecord, FaultState, Faulty};
-pub use link::{DeviceSet, DeviceSetError, LinkError, RobotLink, TrackerLink};
+pub use link::{CarmLink, DeviceSet, DeviceSetError, LinkError, RobotLink, TrackerLink};
 pub use needle::NeedleDeflection;
 pub use or::{ObjectError, Observations, OperatingRoom, OrSettings, RegistrationReport, RelativeOffset};
 
@@ -574,6 +574,9 @@ pub struct Scenario {
     /// The tracker over the wire (its protocol driver and emulator), if set: the simulated
     /// tracker's frames then reach the loop through it; `None`: directly.
     pub tracker_link: Option<Box<dyn TrackerLink>>,
+    /// The C-arm over the wire (an emulated C-arm pushing to our image receiver), if set: the
+    /// simulated C-arm's images then reach the loop, and the registration, through it.
+    pub carm_link: Option<Box<dyn CarmLink>>,
 }
 
 /// Observer of every controller step: the procedure recorder implements it. `input` is called
@@ -765,6 +768,7 @@ impl Scenario {
             sink: None,
             robot_link: None,
             tracker_link: None,
+            carm_link: None,
         }
     }
 
@@ -814,6 +818,7 @@ impl Scenario {
                 sim: &mut self.dev,
                 robot: self.robot_link.as_deref_mut(),
                 tracker: self.tracker_link.as_deref_mut(),
+                carm: self.carm_link.as_deref_mut(),
             },
             state: &mut self.faults,
         }

@@ -83,6 +83,37 @@ pub trait TrackerLink: Send {
     fn deliver(&mut self, measured: TrackerSample, now: Nanos) -> Result<Option<TrackerSample>, LinkError>;
 }
 
+/// A C-arm reached through its wire protocol: the simulated OR's images pushed by an
+/// emulated C-arm to our image receiver.
+pub trait CarmLink: Send {
+    /// One line for the report: the protocol, the address and the link's counters.
+    fn describe(&self) -> String;
+
+    /// The images delivered over the link so far.
+    fn images(&self) -> u64;
+
+    /// The C-arm is being moved to view `view` (the receiver prompts the operator; the
+    /// emulated C-arm takes its positioner angles from it).
+    ///
+    /// # Errors
+    /// The receiver's error.
+    fn position(&mut self, now: Nanos, view: u8) -> Result<(), LinkError>;
+
+    /// An image is requested (the receiver opens the request the next pushed image answers).
+    ///
+    /// # Errors
+    /// The receiver's error.
+    fn request_image(&mut self, now: Nanos, request: &ImageRequest) -> Result<(), LinkError>;
+
+    /// The simulated C-arm's image `taken` arrives at `now`: the emulated C-arm pushes it and
+    /// the receiver hands back what it received (its own image id, the request it answered,
+    /// the pixels and geometry read from the wire).
+    ///
+    /// # Errors
+    /// The push's or the receiver's error (the image counts as lost).
+    fn deliver(&mut self, taken: XrayImage, now: Nanos) -> Result<Option<XrayImage>, LinkError>;
+}
+
 /// The error of a [`DeviceSet`]: a simulated device's or a linked one's.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum DeviceSetError {
@@ -112,6 +143,8 @@ pub struct DeviceSet<'a> {
     pub robot: Option<&'a mut (dyn RobotLink + 'static)>,
     /// The tracker over the wire, if set.
     pub tracker: Option<&'a mut (dyn TrackerLink + 'static)>,
+    /// The C-arm over the wire, if set.
+    pub carm: Option<&'a mut (dyn CarmLink + 'static)>,
 }
 
 impl<'a> DeviceSet<'a> {
@@ -121,6 +154,7 @@ impl<'a> DeviceSet<'a> {
             sim,
             robot: None,
             tracker: None,
+            carm: None,
         }
     }
 }
@@ -205,18 +239,40 @@ impl Carm for DeviceSet<'_> {
     type Error = DeviceSetError;
 
     fn position(&mut self, now: Nanos, view: u8) -> Result<(), DeviceSetError> {
-        Ok(self.sim.position(now, view)?)
+        self.sim.position(now, view)?;
+        if let Some(link) = self.carm.as_deref_mut() {
+            link.position(now, view)?;
+        }
+        Ok(())
     }
 
     fn request_image(&mut self, now: Nanos, request: &ImageRequest) -> Result<(), DeviceSetError> {
-        Ok(self.sim.request_image(now, request)?)
+        self.sim.request_image(now, request)?;
+        if let Some(link) = self.carm.as_deref_mut() {
+            link.request_image(now, request)?;
+        }
+        Ok(())
     }
 
     fn next_due(&self) -> Option<Nanos> {
         Carm::next_due(self.sim)
     }
 
+    /// The simulated C-arm's image due now, through the C-arm's link when one is set; the
+    /// registration then works on the pixels that came over the wire.
     fn poll_image(&mut self, now: Nanos) -> Result<Option<XrayImage>, DeviceSetError> {
-        Ok(self.sim.poll_image(now)?)
+        let Some(taken) = self.sim.poll_image(now)? else {
+            return Ok(None);
+        };
+        match self.carm.as_deref_mut() {
+            None => Ok(Some(taken)),
+            Some(link) => {
+                let got = link.deliver(taken, now)?;
+                if let Some(img) = &got {
+                    self.sim.store_delivered(img);
+                }
+                Ok(got)
+            }
+        }
     }
 }

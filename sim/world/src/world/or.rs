@@ -499,6 +499,29 @@ impl SimDevices {
     }
 }
 
+impl SimDevices {
+    /// Keeps the pixels of an image as they were delivered (over the wire) in place of the
+    /// ones the simulated C-arm recorded when it took it: the registration then works on
+    /// what the receiver read, as a real runtime's does. An image without pixels, or with a
+    /// view or configuration the acquisition did not record, changes nothing.
+    pub(crate) fn store_delivered(&mut self, img: &foramen_drivers::XrayImage) {
+        let (Some(or), Some(pixels)) = (self.or.as_mut(), img.pixels.as_ref()) else {
+            return;
+        };
+        let k = usize::from(img.arrived.view);
+        let obs = &mut or.observations;
+        let slot = match img.arrived.kind {
+            ImageKind::Spine => obs.spine.get_mut(k),
+            ImageKind::Device { config } => obs.device.get_mut(k).and_then(|v| v.get_mut(usize::from(config))),
+        };
+        if let Some(slot) = slot
+            && slot.is_some()
+        {
+            *slot = Some(pixels.clone());
+        }
+    }
+}
+
 impl Scenario {
     /// The registration's input for `request_id`: the observations, the nominal C-arm set-up,
     /// the controller's measurements and configuration, the plan. Nothing else of the world.
