@@ -48,9 +48,11 @@ use crate::carm::{CarmEmulator, CarmEmulatorConfig, SimCarm};
 use crate::ndi::{NdiEmulator, NdiEmulatorConfig};
 use crate::ur::{StepError, UrEmulator, UrEmulatorConfig};
 
-/// How long the link waits for a write to be applied, a package to arrive or the program to
-/// start.
-pub const LINK_TIMEOUT: Duration = Duration::from_secs(2);
+/// How long (wall clock) the link waits for a write to be applied, a package or an image to
+/// arrive, or the program to start. The procedure's clock is the loop's, so a wait costs no
+/// procedure time; it is long enough that a loaded 2-core machine never trips it on a
+/// working link (a cycle takes about 43 µs idle).
+pub const LINK_TIMEOUT: Duration = Duration::from_secs(5);
 
 /// Cycles between reconnection attempts while the link is down (1 s at 125 Hz).
 pub const RECONNECT_EVERY_CYCLES: u64 = 125;
@@ -588,6 +590,8 @@ pub struct WireCarm {
     phantoms: u64,
     prompts_seen: u64,
     pushes: u64,
+    /// Rendered images whose pixels came back from the SCP bit for bit.
+    exact: u64,
     /// Fault: the push with this number (1-based) carries a corrupt geometry tag.
     corrupt_push: Option<u64>,
 }
@@ -633,6 +637,7 @@ impl WireCarm {
             phantoms: 0,
             prompts_seen: 0,
             pushes: 0,
+            exact: 0,
             corrupt_push: None,
         })
     }
@@ -662,10 +667,12 @@ impl CarmLink for WireCarm {
     fn describe(&self) -> String {
         format!(
             "DICOM C-STORE over loopback TCP from the C-arm emulator to our Storage SCP ({}): {} images \
-             ({} of them the emulator's phantom), {} operator prompts, {} unsolicited",
+             ({} of them the emulator's phantom; {} rendered ones decoded bit for bit), {} operator prompts, \
+             {} unsolicited",
             self.scp.local_addr(),
             self.images,
             self.phantoms,
+            self.exact,
             self.prompts_seen,
             self.receiver.unsolicited()
         )
@@ -732,6 +739,13 @@ impl CarmLink for WireCarm {
             match self.receiver.poll_image(now) {
                 Ok(Some(img)) => {
                     self.images += 1;
+                    if let (Some(a), Some(b)) = (&taken.pixels, &img.pixels)
+                        && a.width == b.width
+                        && a.height == b.height
+                        && a.pixels.iter().zip(&b.pixels).all(|(x, y)| x.to_bits() == y.to_bits())
+                    {
+                        self.exact += 1;
+                    }
                     return Ok(Some(img));
                 }
                 Ok(None) if t0.elapsed() < LINK_TIMEOUT => std::thread::sleep(Duration::from_micros(200)),
