@@ -189,7 +189,7 @@ struct SimulateArgs {
     /// the taught acquisition configurations (mm, towards the detector). A height that puts the
     /// device's grid at or below the plan's highest skin entry is refused (on the example CT
     /// that entry is 65.7 mm above the spine centre, and 110 mm is refused).
-    #[arg(long, default_value_t = 160.0)]
+    #[arg(long, default_value_t = 130.0)]
     device_height_mm: f64,
     /// Seed of every random number in the run (logged in the report).
     #[arg(long, default_value_t = 1)]

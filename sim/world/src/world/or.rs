@@ -44,7 +44,9 @@ pub struct OrSettings {
     /// ±this per axis (deg; paper 5; 0 for a rigid spine).
     pub deform_deg: f64,
     /// Height of the injection device's centre above the spine centre at the taught
-    /// configurations (mm, towards the detector).
+    /// configurations (mm, towards the detector; 130 by default: the lever between the device
+    /// and the spine scales the side views' angle errors into the spine's depth, and 130 mm
+    /// still leaves the device's grid about 18 mm above the plan's highest skin entry).
     pub device_height_mm: f64,
     /// The registration's settings.
     pub registration: PipelineSettings,
@@ -65,7 +67,7 @@ impl OrSettings {
             placement_mm: 5.0,
             placement_deg: 2.0,
             deform_deg: 5.0,
-            device_height_mm: 160.0,
+            device_height_mm: 130.0,
             registration: PipelineSettings::fast(seed),
             latency_ns: 15 * S,
         }
