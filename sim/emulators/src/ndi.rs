@@ -273,12 +273,7 @@ impl NdiEmulator {
             let _ = model.join();
             return Err(io::Error::other("NDI emulator: the model thread did not start"));
         }
-        let threads = Arc::new(Mutex::new(Vec::new()));
-        let s = Arc::clone(&shared);
-        let t = Arc::clone(&threads);
-        let accept = std::thread::Builder::new()
-            .name("ndi-accept".into())
-            .spawn(move || accept_loop(&listener, &s, &t))?;
+        let (threads, accept) = spawn_accept(listener, &shared)?;
         Ok(Self {
             shared,
             addr,
@@ -302,12 +297,7 @@ impl NdiEmulator {
         let addr = listener.local_addr()?;
         let shared = Arc::new(Shared::new(cfg));
         let (tx, _rx) = mpsc::channel();
-        let threads = Arc::new(Mutex::new(Vec::new()));
-        let s = Arc::clone(&shared);
-        let t = Arc::clone(&threads);
-        let accept = std::thread::Builder::new()
-            .name("ndi-accept".into())
-            .spawn(move || accept_loop(&listener, &s, &t))?;
+        let (threads, accept) = spawn_accept(listener, &shared)?;
         Ok(Self {
             shared,
             addr,
@@ -458,6 +448,21 @@ fn run_model<S: FrameSource>(
             std::thread::sleep(next - now);
         }
     }
+}
+
+/// The connection threads an emulator joins when it stops.
+type ConnThreads = Arc<Mutex<Vec<JoinHandle<()>>>>;
+
+/// Starts the accept thread on `listener`; returns the list its connection threads join and
+/// its handle.
+fn spawn_accept(listener: TcpListener, shared: &Arc<Shared>) -> io::Result<(ConnThreads, JoinHandle<()>)> {
+    let threads = Arc::new(Mutex::new(Vec::new()));
+    let s = Arc::clone(shared);
+    let t = Arc::clone(&threads);
+    let accept = std::thread::Builder::new()
+        .name("ndi-accept".into())
+        .spawn(move || accept_loop(&listener, &s, &t))?;
+    Ok((threads, accept))
 }
 
 fn accept_loop(listener: &TcpListener, shared: &Arc<Shared>, threads: &Mutex<Vec<JoinHandle<()>>>) {
