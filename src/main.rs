@@ -212,11 +212,17 @@ struct SimulateArgs {
     /// what 0.5 mm does to the registration, whose views then see the spine at different phases).
     #[arg(long, default_value_t = 0.0)]
     breathing_mm: f64,
-    /// The needle's deflection in tissue: how far its tip leaves the straight line at 60 mm
-    /// inserted (mm; quadratic in depth, towards a bevel drawn per target from the seed; 0, the
-    /// default: a straight needle).
+    /// The needle type's deflection in tissue: how far its tip leaves the straight line at
+    /// 60 mm inserted (mm; quadratic in depth, towards the bevel as the injector mounts it;
+    /// each needle bends ±30 % of it and its bevel sits ±10° off the mount, drawn per target
+    /// from the seed; 0, the default: a straight needle). The host predicts the type's bend at
+    /// each target's depth and the controller aims around it.
     #[arg(long, default_value_t = 0.0)]
     deflection_mm: f64,
+    /// Aim the straight shaft at each target instead of around the predicted bend (shows what
+    /// the compensation is worth; no effect on a straight needle).
+    #[arg(long)]
+    no_deflection_compensation: bool,
     /// Standard deviation of the simulated robot's DH length errors (mm).
     #[arg(long, default_value_t = 1.0)]
     dh_error_mm: f64,
@@ -576,6 +582,7 @@ fn scenario_config(args: &SimulateArgs, seed: u64) -> ScenarioConfig {
         dh_error_rad: args.dh_error_rad,
         breathing_mm: args.breathing_mm,
         deflection_mm: args.deflection_mm,
+        compensate_deflection: !args.no_deflection_compensation,
         pace: args.pace,
         ..ScenarioConfig::default()
     };

@@ -373,8 +373,13 @@ fn sections(r: &RunReport<'_>, pictures: &[(String, String)], overlays: &[(Strin
     });
     s.text.push(if o.deflection.bends() {
         format!(
-            "Needle: bends in tissue, {:.2} mm off its straight line at 60 mm inserted (quadratic in depth, towards its bevel).",
-            o.deflection.at_60mm
+            "Needle: bends in tissue, {:.2} mm off its straight line at 60 mm inserted for the needle type (quadratic in depth, towards its bevel; each needle ±30 %, its bevel ±10° off the mount); {}.",
+            o.deflection.at_60mm,
+            if o.deflection_compensated {
+                "the controller aimed around the bend the host predicted at each target's depth"
+            } else {
+                "not compensated: the straight shaft was aimed at each target"
+            }
         )
     } else {
         "Needle: straight (no deflection).".into()
@@ -415,7 +420,7 @@ fn sections(r: &RunReport<'_>, pictures: &[(String, String)], overlays: &[(Strin
 
     let mut s = section("Error budget");
     s.text.push(
-        "Per target, the tip error vector split by its source (measured in the simulator against its truth, never given to the controller): registration = the believed minus the true target on the still anatomy (registered vs true vertebra pose at its mean position, at the target); breathing = that target minus where the breathing has it when the insertion completes; calibration = the true rigid tip (the shaft's straight end, where the robot holds it) minus the tip the controller's calibration puts at the true marker pose (at the tip); deflection = the needle's true tip minus its rigid tip (how far it bent in tissue); control = that tip minus the believed target (tracker noise, filtering, the closed loop). Lengths in mm, in brackets the signed share along the tip error (the shares add up to it); angles: believed vs true line, calibrated vs true needle axis, calibrated axis vs believed line."
+        "Per target, the tip error vector split by its source (measured in the simulator against its truth, never given to the controller): registration = the believed minus the true target on the still anatomy (registered vs true vertebra pose at its mean position, at the target); breathing = that target minus where the breathing has it when the insertion completes; calibration = the true rigid tip (the shaft's straight end, where the robot holds it) minus the tip the controller's calibration puts at the true marker pose (at the tip, both moved by the predicted bend); deflection = the needle's true tip minus its rigid tip, less the bend the host predicted and the controller aimed around (how far it bent beyond the compensation; the whole bend without it); control = that tip minus the believed target (tracker noise, filtering, the closed loop). Lengths in mm, in brackets the signed share along the tip error (the shares add up to it); angles: believed vs true line, calibrated vs true needle axis, calibrated axis vs believed line."
             .into(),
     );
     if !o.targets.is_empty() {

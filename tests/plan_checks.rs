@@ -112,6 +112,25 @@ fn a_needle_too_short_for_the_depth_is_rejected() {
 }
 
 #[test]
+fn a_predicted_tip_offset_too_long_or_not_finite_is_rejected() {
+    // The host's predicted bend (the controller aims around it) is bounded, and a NaN is no
+    // bend at all: both refused.
+    let s = scenario();
+    let mut plan = s.plan().clone();
+    plan.targets[1].tip_offset_mm = [2.4, -1.8, 0.0]; // 3 mm, at the limit: accepted
+    let (c, _) = load(&s, plan.clone());
+    assert_eq!(c.phase().kind(), PhaseKind::Acquire);
+    plan.targets[1].tip_offset_mm = [2.4, -1.9, 0.0];
+    let (target, check, value, threshold) = rejected(&s, plan.clone());
+    assert_eq!((target, check, threshold), (1, PlanCheck::TipOffset, 3.0));
+    assert!((value - 2.4f64.hypot(1.9)).abs() < 1e-12, "{value}");
+    plan.targets[1].tip_offset_mm = [f64::NAN, 0.0, 0.0];
+    let (target, check, value, _) = rejected(&s, plan);
+    assert_eq!((target, check), (1, PlanCheck::TipOffset));
+    assert!(value.is_nan());
+}
+
+#[test]
 fn an_unreachable_target_is_rejected() {
     let s = scenario();
     let mut plan = s.plan().clone();

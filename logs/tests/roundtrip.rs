@@ -150,7 +150,7 @@ fn generators_cover_every_variant() {
     assert_eq!(n::<Hazard>(), Hazard::ALL.len());
     assert_eq!(n::<Decision>(), 6);
     assert_eq!(n::<Quantity>(), 19);
-    assert_eq!(n::<PlanCheck>(), 10);
+    assert_eq!(n::<PlanCheck>(), 11);
     assert_eq!(n::<RegistrationCheck>(), 16);
     assert_eq!(n::<InputFault>(), 6);
     assert_eq!(n::<PixelFormat>(), 2);

@@ -251,6 +251,9 @@ pub struct GuardThresholds {
     pub zone_margin_mm: f64,
     /// H9: usable needle length beyond the insertion depth (mm).
     pub needle_length_margin_mm: f64,
+    /// H9: longest predicted tip offset ([`PlanTarget::tip_offset_mm`]) a plan may carry (mm).
+    #[serde(default = "default_max_tip_offset_mm")]
+    pub max_tip_offset_mm: f64,
     /// H10: software joint limits sit this far inside the mechanical ones (rad).
     pub joint_margin_rad: f64,
     /// H10: smallest manipulability at which motion continues (dimensionless).
@@ -262,6 +265,14 @@ pub struct GuardThresholds {
 #[must_use]
 pub const fn default_skin_margin_mm() -> f64 {
     5.0
+}
+
+/// [`GuardThresholds::max_tip_offset_mm`]'s default (mm; also for configurations written
+/// before it existed). The epidural target is about 4 mm wide; a predicted bend above 3 mm is
+/// taken for a plan error, not a bend to aim around.
+#[must_use]
+pub const fn default_max_tip_offset_mm() -> f64 {
+    3.0
 }
 
 impl Default for GuardThresholds {
@@ -287,6 +298,7 @@ impl Default for GuardThresholds {
             min_bone_clearance_mm: 2.0,
             zone_margin_mm: 0.5,
             needle_length_margin_mm: 10.0,
+            max_tip_offset_mm: default_max_tip_offset_mm(),
             joint_margin_rad: 2.0 * DEG,
             manipulability_min: 0.005,
         }
@@ -386,6 +398,14 @@ pub struct PlanTarget {
     pub bone_clearance_mm: f64,
     /// Needle length (mm).
     pub needle_length_mm: f64,
+    /// Where this target's needle tip is predicted to be against the straight shaft when it
+    /// reaches the target, in the needle-tip frame (mm): the bevel's deflection in tissue, to
+    /// compensate (zeros: a straight needle, no compensation). The controller's tip estimate
+    /// is the calibrated tip moved by it, so the closed loop puts the *predicted* tip on the
+    /// planned line and the shaft runs beside it; bounded by
+    /// [`GuardThresholds::max_tip_offset_mm`] (H9).
+    #[serde(default)]
+    pub tip_offset_mm: [f64; 3],
 }
 
 /// The procedure plan: the targets in order, and the expected patient placement used to check

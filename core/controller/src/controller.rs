@@ -818,6 +818,10 @@ impl Controller {
                     crate::config::MAX_TARGETS as f64,
                 ));
             }
+            let offset = Vector3::from(t.tip_offset_mm).norm();
+            if !(offset <= g.max_tip_offset_mm) {
+                return Err((i8_, PlanCheck::TipOffset, offset, g.max_tip_offset_mm));
+            }
             if !check_plan {
                 continue;
             }
@@ -855,7 +859,7 @@ impl Controller {
         let m = &c.motion;
         let a = &c.acquisition;
         let pos = |x: f64| x.is_finite() && x > 0.0;
-        let checks: [(bool, u8); 17] = [
+        let checks: [(bool, u8); 18] = [
             (self.chain.is_some(), 1),
             (
                 usize::from(a.views) >= 1 && usize::from(a.views) <= crate::config::MAX_VIEWS,
@@ -903,6 +907,7 @@ impl Controller {
                 16,
             ),
             (g.skin_margin_mm >= 0.0 && g.skin_margin_mm < m.standoff_mm, 17),
+            (g.max_tip_offset_mm.is_finite() && g.max_tip_offset_mm >= 0.0, 18),
         ];
         for (ok, code) in checks {
             if !ok {
@@ -1516,7 +1521,7 @@ impl Controller {
         // Tip estimate.
         match (marker, patient, self.chain) {
             (Some(m), Some(p), Some(chain)) => {
-                let tip = (p.inverse() * m * chain.marker_from_tip).origin();
+                let tip = p.inverse() * m * chain.marker_from_tip * self.tip_offset();
                 let alpha = self.config.motion.tip_filter_alpha;
                 self.tip_filter = Some(match self.tip_filter {
                     Some(f) => f + (tip - f) * alpha,
@@ -1706,6 +1711,18 @@ impl Controller {
             }
             Some(Motion::Hold) | None => {}
         }
+    }
+
+    /// The predicted tip of the needle now mounted (the current target's,
+    /// [`crate::config::PlanTarget::tip_offset_mm`]) in the needle-tip frame: the origin for a
+    /// straight needle or before a plan is loaded.
+    fn tip_offset(&self) -> Point<NeedleTip> {
+        let offset = self
+            .plan
+            .as_ref()
+            .and_then(|p| p.targets.get(usize::from(self.next_target)))
+            .map_or([0.0; 3], |t| t.tip_offset_mm);
+        Point::new(offset[0], offset[1], offset[2])
     }
 
     fn tip_estimate(&self) -> Option<TipEstimate> {

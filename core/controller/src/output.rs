@@ -230,6 +230,9 @@ pub enum PlanCheck {
     BadConfig,
     /// A target's vertebra index is out of range.
     BadVertebra,
+    /// A target's predicted tip offset is not finite or longer than the limit (value: its
+    /// length, mm).
+    TipOffset,
 }
 
 /// Why a registration result failed verification (H1).

@@ -489,6 +489,9 @@ impl PlanFile {
                 zone,
                 bone_clearance_mm: clearance,
                 needle_length_mm: t.needle.length_mm,
+                // The plan file knows the needle, not how it bends in this patient: a straight
+                // needle here; the host that runs the procedure sets the bend it predicts.
+                tip_offset_mm: [0.0; 3],
             };
             targets
                 .push(target)

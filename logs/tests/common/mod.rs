@@ -171,20 +171,24 @@ pub fn plan_target() -> BoxedStrategy<PlanTarget> {
         zone::<Ct>(),
         num(),
         num(),
+        (num(), num(), num()),
     )
-        .prop_map(|(label, side, vertebra, (entry, target), zone, clearance, length)| {
-            let mut t = PlanTarget {
-                label: Default::default(),
-                side,
-                vertebra,
-                line: Line { entry, target },
-                zone,
-                bone_clearance_mm: clearance,
-                needle_length_mm: length,
-            };
-            t.label.push_str(&label).expect("label fits in 24 bytes");
-            t
-        })
+        .prop_map(
+            |(label, side, vertebra, (entry, target), zone, clearance, length, (ox, oy, oz))| {
+                let mut t = PlanTarget {
+                    label: Default::default(),
+                    side,
+                    vertebra,
+                    line: Line { entry, target },
+                    zone,
+                    bone_clearance_mm: clearance,
+                    needle_length_mm: length,
+                    tip_offset_mm: [ox, oy, oz],
+                };
+                t.label.push_str(&label).expect("label fits in 24 bytes");
+                t
+            },
+        )
         .boxed()
 }
 

@@ -25,7 +25,7 @@ pub mod world;
 
 pub use world::{
     CarmLink, DeviceSet, DeviceSetError, ErrorBudget, ExpectedEnd, Fault, FaultRecord, FaultScenario, FaultState,
-    Faulty, Input, LinkError, ObjectError, Observations, OperatingRoom, OrSettings, RegistrationReport,
-    RegistrationSource, RelativeOffset, RobotLink, RunOutcome, Scenario, ScenarioConfig, SimDevices, StepSink,
-    TargetOutcome, TrackerLink, TrueChain, true_chain,
+    Faulty, Input, LinkError, MOUNT_RAD, MOUNT_SD_RAD, NeedleDeflection, ObjectError, Observations, OperatingRoom,
+    OrSettings, RegistrationReport, RegistrationSource, RelativeOffset, RobotLink, RunOutcome, SCALE_SD, Scenario,
+    ScenarioConfig, SimDevices, StepSink, TargetOutcome, TrackerLink, TrueChain, true_chain,
 };

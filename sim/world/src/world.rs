@@ -28,7 +28,7 @@ pub use breathing::Breathing;
 pub use devices::SimDevices;
 pub use faults::{FaultRecord, FaultState, Faulty};
 pub use link::{CarmLink, DeviceSet, DeviceSetError, LinkError, RobotLink, TrackerLink};
-pub use needle::NeedleDeflection;
+pub use needle::{MOUNT_RAD, MOUNT_SD_RAD, NeedleDeflection, SCALE_SD};
 pub use or::{ObjectError, Observations, OperatingRoom, OrSettings, RegistrationReport, RelativeOffset};
 
 const MS: u64 = 1_000_000;
@@ -394,9 +394,13 @@ pub struct ScenarioConfig {
     /// the patient reference marker (mm; half of it cranio-caudal; [`Breathing`]). 0, the
     /// default (and `foramen simulate`'s): a still patient, as the paper assumes.
     pub breathing_mm: f64,
-    /// The needle's lateral tip deflection at 60 mm inserted (mm; [`NeedleDeflection`]). 0,
-    /// the default (and `foramen simulate`'s): a straight needle.
+    /// The needle type's lateral tip deflection at 60 mm inserted (mm; [`NeedleDeflection`]).
+    /// 0, the default (and `foramen simulate`'s): a straight needle.
     pub deflection_mm: f64,
+    /// Whether the host gives each planned target the bend it predicts
+    /// ([`NeedleDeflection::predicted_offset`]) for the controller to aim around (true, the
+    /// default); false aims the straight shaft at the target.
+    pub compensate_deflection: bool,
 }
 
 impl Default for ScenarioConfig {
@@ -418,6 +422,7 @@ impl Default for ScenarioConfig {
             reacquisitions: 1,
             breathing_mm: 0.0,
             deflection_mm: 0.0,
+            compensate_deflection: true,
         }
     }
 }
@@ -450,18 +455,20 @@ pub struct TargetOutcome {
 /// truth when the insertion completed (nothing of it reaches the controller). With `P` the true
 /// target (where the anatomy is then), `B` the target the controller believed (the plan's
 /// target through the registration it held), `Ĉ` the tip the controller's calibration puts at
-/// the true device-marker pose (as a noise-free tracker would show it) and `T` the needle's true
-/// tip, the five vectors (`SF`, mm)
+/// the true device-marker pose (as a noise-free tracker would show it; with the predicted bend
+/// of [`foramen_controller::config::PlanTarget::tip_offset_mm`] when the host compensates), `T`
+/// the needle's true tip and `p̂` that predicted bend at the true rigid tip, the five vectors
+/// (`SF`, mm)
 ///
 /// * registration `B − P̄`: the registered vs the true pose of the target's vertebra, at the
 ///   target, `P̄` the true target on the still anatomy (its mean position, what the images
 ///   average over);
 /// * motion `P̄ − P`: where the breathing has the target when the insertion completes
 ///   ([`Breathing`]; zero for a still patient);
-/// * calibration `R − Ĉ`: the controller's marker → tip calibration vs the true chain, at the
-///   tip, `R` the rigid tip (the shaft's straight end, where the robot holds it);
-/// * deflection `T − R`: how far the needle bent ([`NeedleDeflection`]; zero for a straight
-///   needle);
+/// * calibration `R + p̂ − Ĉ`: the controller's marker → tip calibration vs the true chain, at
+///   the tip, `R` the rigid tip (the shaft's straight end, where the robot holds it);
+/// * deflection `T − R − p̂`: how far the needle bent beyond the bend the host predicted
+///   ([`NeedleDeflection`]; zero for a straight needle; the whole bend without compensation);
 /// * control `Ĉ − B`: where the controller put its (noise-free) tip vs the target it believed;
 ///   it holds tracker noise, filtering and the closed loop's residual;
 ///
@@ -472,9 +479,9 @@ pub struct ErrorBudget {
     pub registration: [f64; 3],
     /// `P̄ − P` (mm, `SF`).
     pub motion: [f64; 3],
-    /// `R − Ĉ` (mm, `SF`).
+    /// `R + p̂ − Ĉ` (mm, `SF`).
     pub calibration: [f64; 3],
-    /// `T − R` (mm, `SF`).
+    /// `T − R − p̂` (mm, `SF`).
     pub deflection: [f64; 3],
     /// `Ĉ − B` (mm, `SF`).
     pub control: [f64; 3],
@@ -532,6 +539,9 @@ pub struct RunOutcome {
     pub breathing: Breathing,
     /// The needles' deflection in this run (truth).
     pub deflection: NeedleDeflection,
+    /// Whether the host gave the controller the bends it predicted
+    /// ([`ScenarioConfig::compensate_deflection`]).
+    pub deflection_compensated: bool,
 }
 
 /// A host-side input the loop will feed (the registration worker's answer, the operator's
@@ -702,6 +712,7 @@ impl Scenario {
                 zone,
                 bone_clearance_mm: 4.0,
                 needle_length_mm: 90.0,
+                tip_offset_mm: [0.0; 3],
             });
         }
         let plan = Plan {
@@ -753,7 +764,7 @@ impl Scenario {
             tracker_latency_ns: cfg.tracker_latency_ns,
             render: cfg.registration == RegistrationSource::Pipeline,
         });
-        Self {
+        let mut s = Self {
             controller: Controller::new(config),
             faults: FaultState::new(&cfg.faults),
             cfg,
@@ -769,6 +780,23 @@ impl Scenario {
             robot_link: None,
             tracker_link: None,
             carm_link: None,
+        };
+        s.aim_around_the_bend();
+        s
+    }
+
+    /// Gives every planned target the bend the host predicts for its needle at the target's
+    /// depth ([`NeedleDeflection::predicted_offset`]), or none when
+    /// [`ScenarioConfig::compensate_deflection`] is off or the needles are straight.
+    fn aim_around_the_bend(&mut self) {
+        let deflection = self.deflection();
+        let on = self.cfg.compensate_deflection;
+        for t in &mut self.plan.targets {
+            t.tip_offset_mm = if on {
+                deflection.predicted_offset(t.line.length())
+            } else {
+                [0.0; 3]
+            };
         }
     }
 
@@ -1301,7 +1329,8 @@ impl Scenario {
                     .filter(|(g, _)| *g == t)
                     .map(|(_, g)| g.line)
                     .or_else(|| believed_line.filter(|(g, _)| *g == t).map(|(_, l)| l));
-                let budget = self.error_budget(&line, &mean_line, believed.as_ref(), &tip);
+                let predicted = self.plan.targets[usize::from(t)].tip_offset_mm;
+                let budget = self.error_budget(&line, &mean_line, believed.as_ref(), &tip, predicted);
                 let ct_from_sf = sf_from_ct.inverse();
                 let tip_ct = ct_from_sf * tip;
                 let length = self.plan.targets[usize::from(t)].needle_length_mm;
@@ -1362,18 +1391,21 @@ impl Scenario {
             operator: operator_log,
             breathing: self.dev.breathing,
             deflection: self.deflection(),
+            deflection_compensated: self.cfg.compensate_deflection,
         }
     }
 
     /// The tip error's sources now ([`ErrorBudget`]) for the true planned line `truth` and the
     /// line the controller believed (`None`: its geometry was gone, the registration part is
-    /// then taken as zero and the control part holds it).
+    /// then taken as zero and the control part holds it), the needle's true tip and the bend
+    /// the host predicted for it (the needle-tip frame).
     fn error_budget(
         &self,
         truth: &Line<PatientRef>,
         mean: &Line<PatientRef>,
         believed: Option<&Line<PatientRef>>,
         needle_tip: &Point<PatientRef>,
+        predicted: [f64; 3],
     ) -> ErrorBudget {
         let believed = believed.copied().unwrap_or(*mean);
         let tip = self.true_tip_sf();
@@ -1387,12 +1419,13 @@ impl Scenario {
             let d = a.coords.coords - b.coords.coords;
             [d.x, d.y, d.z]
         };
+        let bend = Point::<NeedleTip>::new(predicted[0], predicted[1], predicted[2]);
         let (p, m, b, c, r, t) = (
             truth.target,
             mean.target,
             believed.target,
-            cal_tip.origin(),
-            tip.origin(),
+            cal_tip * bend,
+            tip * bend,
             *needle_tip,
         );
         let axis_true = tip.rotation() * Vector3::z();

@@ -342,6 +342,7 @@ impl Scenario {
         s.dev.q = config.acquisition.configs[0];
         s.controller = Controller::new(config);
         s.plan = plan;
+        s.aim_around_the_bend();
         s.dev.or = Some(Box::new(OperatingRoom {
             assets,
             settings,
