@@ -260,6 +260,13 @@ struct SimulateArgs {
     /// decodes). The injector, which has no wire protocol, is reached in-process.
     #[arg(long)]
     over_wire: bool,
+    /// Stream the procedure to 3D Slicer over OpenIGTLink: listen on this address (e.g.
+    /// `127.0.0.1:18944`, Slicer's OpenIGTLinkIF connector in client mode connects to it,
+    /// whenever it likes) and send the plan, the needle as the controller measures it (20 Hz)
+    /// and the registered X-rays. Output only: the procedure never waits for it. With
+    /// `--over-wire` and no `--slicer`, a Slicer stand-in on a loopback port receives it.
+    #[arg(long, value_name = "ADDR")]
+    slicer: Option<String>,
 }
 
 impl SimulateArgs {
@@ -704,6 +711,27 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
                     return ExitCode::FAILURE;
                 }
             }
+            if args.slicer.is_none() {
+                match foramen_emulators::wire::WireSlicer::start() {
+                    Ok(s) => scenario.display_link = Some(Box::new(s)),
+                    Err(e) => {
+                        eprintln!("error: --over-wire: {e}");
+                        return ExitCode::FAILURE;
+                    }
+                }
+            }
+        }
+        if let Some(addr) = &args.slicer {
+            match foramen_sim::SlicerDisplay::bind(addr.as_str()) {
+                Ok(d) => {
+                    outln!("3D Slicer: listening on {} (OpenIGTLink)", d.local_addr());
+                    scenario.display_link = Some(Box::new(d));
+                }
+                Err(e) => {
+                    eprintln!("error: --slicer {addr}: {e}");
+                    return ExitCode::FAILURE;
+                }
+            }
         }
         let path = log_path(&args.log, args.runs, seed);
         if !args.no_log {
@@ -774,6 +802,18 @@ fn simulate(args: &SimulateArgs) -> ExitCode {
         }
         if let Some(link) = &scenario.carm_link {
             outln!("C-arm over the wire: {}", link.describe());
+        }
+        if let Some(display) = scenario.display_link.as_mut() {
+            match display.finish() {
+                Ok(line) => outln!("3D Slicer: {line}"),
+                Err(e) => outln!("3D Slicer: {e}"),
+            }
+            for (t, e) in scenario.display_errors.iter().take(5) {
+                outln!("  display error at t={:.3} s: {e}", *t as f64 * 1e-9);
+            }
+            if scenario.display_errors.len() > 5 {
+                outln!("  … {} display error(s) in all", scenario.display_errors.len());
+            }
         }
         outln!(
             "{}",

@@ -14,7 +14,7 @@ use foramen_controller::PhaseKind;
 use foramen_controller::event::{Event, Input};
 use foramen_controller::kinematics::RobotModel;
 use foramen_controller::output::Hazard;
-use foramen_emulators::wire::{WireCarm, WireRobot, WireTracker};
+use foramen_emulators::wire::{WireCarm, WireRobot, WireSlicer, WireTracker};
 use foramen_sim::carm::CarmSettings;
 use foramen_sim::{FaultScenario, RunOutcome, Scenario, ScenarioConfig};
 
@@ -398,4 +398,94 @@ fn a_pushed_image_with_a_corrupt_geometry_tag_is_refused_lost_and_re_requested()
     );
     assert_eq!(o.final_phase, PhaseKind::Done, "{:?}", o.transitions);
     assert!(o.targets.iter().all(|t| t.in_zone), "{:?}", o.targets);
+}
+
+#[test]
+fn the_procedure_streams_to_slicer_and_the_display_changes_no_input() {
+    // The default procedure with the navigation display (3D Slicer over OpenIGTLink, the
+    // stand-in on a loopback port): the stand-in receives the plan, in RAS, and the needle at
+    // 20 Hz once a registration is verified, as many as were sent; the controller's inputs
+    // are the run's without a display, bit for bit (the display is output only).
+    let cfg = ScenarioConfig::default();
+    let (plain, plain_outcome, _) = run(&cfg, false, None);
+    let mut sc = Scenario::new(cfg);
+    let slicer = WireSlicer::start().expect("the display starts");
+    let received = slicer.received();
+    sc.display_link = Some(Box::new(slicer));
+    let o = sc.run();
+    let line = sc
+        .display_link
+        .as_mut()
+        .expect("the display")
+        .finish()
+        .expect("the display finishes");
+    assert!(sc.display_errors.is_empty(), "{:?}", sc.display_errors);
+    let view = received.lock().expect("the view").clone().expect("the stand-in's view");
+    assert_eq!(o.final_phase, PhaseKind::Done);
+    assert_eq!(plain.inputs.len(), sc.inputs.len());
+    for (k, (x, y)) in plain.inputs.iter().zip(&sc.inputs).enumerate() {
+        assert!(
+            bytes(x) == bytes(y),
+            "input {k} differs with the display: {x:?} vs {y:?}"
+        );
+    }
+    assert!(bytes(&plain.commands) == bytes(&sc.commands), "commands");
+    assert_eq!(plain_outcome.targets.len(), o.targets.len());
+
+    // The plan: Entry_N and Target_N per line, LPS → RAS (x and y negated), f32.
+    assert_eq!(view.plans, 1, "{line}");
+    assert_eq!(view.plan_points.len(), 2 * sc.plan().targets.len());
+    for (i, t) in sc.plan().targets.iter().enumerate() {
+        for (k, (name, p)) in [("Entry", t.line.entry), ("Target", t.line.target)]
+            .into_iter()
+            .enumerate()
+        {
+            let (got_name, got) = &view.plan_points[2 * i + k];
+            assert_eq!(got_name, &format!("{name}_{}", i + 1));
+            let lps = p.to_array();
+            let want = [-lps[0] as f32, -lps[1] as f32, lps[2] as f32];
+            assert_eq!(got, &want, "{name}_{}", i + 1);
+        }
+    }
+    // The needle: every pose sent arrived; 20 Hz over the time a target was worked on.
+    let sent = o
+        .transitions
+        .iter()
+        .find(|(_, from, _)| *from == PhaseKind::Register)
+        .map(|(t, _, _)| *t)
+        .expect("a registration");
+    let worked_s = (o.end_time_ns - sent) as f64 * 1e-9;
+    assert!(
+        view.needle_poses as f64 > 0.9 * worked_s * 20.0 && view.needle_poses as f64 <= worked_s * 20.0 + 1.0,
+        "{} needle poses over {worked_s:.1} s",
+        view.needle_poses
+    );
+    assert!(
+        line.contains(&format!("{} needle pose(s)", view.needle_poses)),
+        "{line}"
+    );
+    // The last pose: a rigid transform, its tip near the last target's line (it was being
+    // retracted along it).
+    let last = view.last_needle.expect("a needle pose");
+    let r = nalgebra::Matrix3::from_fn(|i, j| f64::from(last.rows[i][j]));
+    assert!((r.transpose() * r - nalgebra::Matrix3::identity()).norm() < 1e-5, "{r}");
+    let tip_ras = [
+        f64::from(last.rows[0][3]),
+        f64::from(last.rows[1][3]),
+        f64::from(last.rows[2][3]),
+    ];
+    let tip = nalgebra::Point3::new(-tip_ras[0], -tip_ras[1], tip_ras[2]);
+    let l = sc.plan().targets.last().expect("a target").line;
+    let (e, g) = (l.entry.to_array(), l.target.to_array());
+    let (e, g) = (
+        nalgebra::Point3::new(e[0], e[1], e[2]),
+        nalgebra::Point3::new(g[0], g[1], g[2]),
+    );
+    let u = (g - e).normalize();
+    let off_line = ((tip - e) - u * (tip - e).dot(&u)).norm();
+    assert!(
+        off_line < 2.0,
+        "the last needle pose is {off_line:.2} mm off the last line"
+    );
+    assert!(view.xray_sizes.is_empty(), "the perfect registration renders no X-ray");
 }

@@ -99,7 +99,7 @@ fn three_seeded_procedures_meet_the_targets_and_their_reports_reproduce() {
 fn a_breathing_patient_and_a_bending_needle_are_reported_and_booked_and_bad_values_refused() {
     // Two procedures with 0.5 mm of breathing (perfect registration of the still anatomy) and
     // needles bending 0.5 mm at 60 mm: the report says so, the budget books both, the targets
-    // still hold.
+    // still hold; the compensation leaves less than half of the bend it leaves without.
     let dir = std::env::temp_dir().join(format!("foramen-simulate-breathing-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
@@ -141,12 +141,44 @@ fn a_breathing_patient_and_a_bending_needle_are_reported_and_booked_and_bad_valu
         .and_then(|s| s.split_whitespace().next())
         .and_then(|s| s.parse().ok())
         .unwrap_or_else(|| panic!("no deflection part in `{budget}`"));
-    assert!(deflection > 0.3 && deflection < 0.8, "{budget}");
+    // Compensated (the default): what is left is the needles' own spread about the
+    // prediction, about a third of the bend (0.150 mm mean over seeds 1–20, measured).
+    assert!(deflection > 0.0 && deflection < 0.3, "{budget}");
     let report = std::fs::read_to_string(rep.join("seed-1").join("report.md")).expect("report.md");
     assert!(report.contains("Patient: breathing"), "{report}");
     assert!(report.contains("breathing mm (share)"), "{report}");
     assert!(report.contains("Needle: bends in tissue, 0.50 mm"), "{report}");
+    assert!(report.contains("the controller aimed around the bend"), "{report}");
     assert!(report.contains("deflection mm (share)"), "{report}");
+    // Not compensated, the same needles: the whole bend (0.521 mm mean over seeds 1–20).
+    let o = Command::new(BIN)
+        .args([
+            "simulate",
+            "--registration",
+            "perfect",
+            "--runs",
+            "2",
+            "--deflection-mm",
+            "0.5",
+            "--no-deflection-compensation",
+            "--no-log",
+            "--no-report",
+        ])
+        .output()
+        .expect("run foramen simulate");
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{out}\n{}", String::from_utf8_lossy(&o.stderr));
+    let uncompensated: f64 = out
+        .lines()
+        .find(|l| l.starts_with("error budget over 4 insertions"))
+        .and_then(|l| l.split("deflection ").nth(1))
+        .and_then(|s| s.split_whitespace().next())
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("no deflection part in:\n{out}"));
+    assert!(
+        uncompensated > 0.3 && uncompensated < 0.8 && uncompensated > 2.0 * deflection,
+        "{uncompensated} mm uncompensated vs {deflection} mm compensated"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 
     for (bad, flag) in [

@@ -768,3 +768,165 @@ impl CarmLink for WireCarm {
 fn from_carm<E: DeviceError>(what: &str, e: &E) -> LinkError {
     carm_error(e.kind(), format!("{what}: {e}"))
 }
+
+/// What the Slicer stand-in received over the procedure's OpenIGTLink link.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct SlicerView {
+    /// Plans (POINT `plan`) and the points of the last one, as sent (RAS).
+    pub plans: u64,
+    /// The last plan's points: name and RAS position.
+    pub plan_points: Vec<(String, [f32; 3])>,
+    /// Needle poses (TRANSFORM `needle`) and the last one, as sent (RAS).
+    pub needle_poses: u64,
+    /// The last needle pose.
+    pub last_needle: Option<foramen_drivers::igtl::Transform>,
+    /// X-rays (IMAGE `xray`): their sizes.
+    pub xray_sizes: Vec<[u16; 3]>,
+    /// Messages of any other kind or device name.
+    pub other: u64,
+}
+
+/// 3D Slicer over the wire: the procedure's [`foramen_sim::SlicerDisplay`] (an OpenIGTLink
+/// server on loopback) with the Slicer stand-in ([`crate::slicer::SlicerEmulator`]) connected
+/// to it, collecting on its own thread everything the procedure sends.
+pub struct WireSlicer {
+    display: foramen_sim::SlicerDisplay,
+    viewer: Option<std::thread::JoinHandle<Result<SlicerView, String>>>,
+    received: std::sync::Arc<std::sync::Mutex<Option<SlicerView>>>,
+}
+
+impl WireSlicer {
+    /// Starts the display on a free loopback port and connects the stand-in.
+    ///
+    /// # Errors
+    /// The server does not bind, or the stand-in does not connect.
+    pub fn start() -> Result<Self, LinkError> {
+        use foramen_drivers::igtl::Content;
+        let mut display = foramen_sim::SlicerDisplay::bind("127.0.0.1:0")?;
+        let addr = display.local_addr();
+        let viewer = std::thread::Builder::new()
+            .name("slicer-stand-in".into())
+            .spawn(move || -> Result<SlicerView, String> {
+                let mut slicer = crate::slicer::SlicerEmulator::connect(addr).map_err(|e| e.to_string())?;
+                let mut view = SlicerView::default();
+                loop {
+                    match slicer.receive(Duration::from_millis(200)) {
+                        Ok(Some(msg)) => match (msg.device_name.as_str(), msg.content) {
+                            (foramen_drivers::igtl::link::PLAN_DEVICE, Content::Point(points)) => {
+                                view.plans += 1;
+                                view.plan_points = points.into_iter().map(|p| (p.name, p.position)).collect();
+                            }
+                            (foramen_drivers::igtl::link::NEEDLE_DEVICE, Content::Transform(t)) => {
+                                view.needle_poses += 1;
+                                view.last_needle = Some(t);
+                            }
+                            (foramen_drivers::igtl::link::XRAY_DEVICE, Content::Image(img)) => {
+                                view.xray_sizes.push(img.size);
+                            }
+                            _ => view.other += 1,
+                        },
+                        Ok(None) => {}
+                        Err(foramen_drivers::igtl::IgtlError::Disconnected { .. }) => return Ok(view),
+                        Err(e) => return Err(e.to_string()),
+                    }
+                }
+            })
+            .map_err(|e| LinkError {
+                device: "slicer",
+                kind: ErrorKind::Other,
+                message: format!("cannot start the Slicer stand-in: {e}"),
+            })?;
+        display.accept()?;
+        Ok(Self {
+            display,
+            viewer: Some(viewer),
+            received: std::sync::Arc::default(),
+        })
+    }
+
+    /// Where [`WireSlicer::finish`] leaves what the stand-in received (a handle to keep when
+    /// the link is handed to a scenario as a `Box<dyn DisplayLink>`).
+    #[must_use]
+    pub fn received(&self) -> std::sync::Arc<std::sync::Mutex<Option<SlicerView>>> {
+        std::sync::Arc::clone(&self.received)
+    }
+
+    /// What the display sent.
+    #[must_use]
+    pub fn counts(&self) -> foramen_sim::DisplayCounts {
+        self.display.counts
+    }
+
+    /// Sends what still waits, closes the connection and returns what the stand-in received.
+    ///
+    /// # Errors
+    /// What waits cannot be sent within 5 s, or the stand-in failed (a message it could not
+    /// decode).
+    pub fn finish(&mut self) -> Result<SlicerView, LinkError> {
+        let fail = |message: String| LinkError {
+            device: "slicer",
+            kind: ErrorKind::Other,
+            message,
+        };
+        let drained = self.display.drain(5000)?;
+        self.display.close();
+        let viewer = self.viewer.take().ok_or_else(|| fail("already finished".into()))?;
+        let view = viewer
+            .join()
+            .map_err(|_| fail("the Slicer stand-in panicked".into()))?
+            .map_err(|e| fail(format!("the Slicer stand-in: {e}")))?;
+        if let Ok(mut r) = self.received.lock() {
+            *r = Some(view.clone());
+        }
+        if !drained {
+            return Err(fail("the last messages did not leave within 5 s".into()));
+        }
+        Ok(view)
+    }
+}
+
+impl foramen_sim::DisplayLink for WireSlicer {
+    fn describe(&self) -> String {
+        self.display.describe()
+    }
+
+    fn finish(&mut self) -> Result<String, LinkError> {
+        let view = WireSlicer::finish(self)?;
+        let sizes: Vec<String> = view.xray_sizes.iter().map(|s| format!("{}×{}", s[0], s[1])).collect();
+        Ok(format!(
+            "{}; the Slicer stand-in received {} plan(s) ({} points), {} needle pose(s), {} X-ray(s) ({})",
+            self.display.describe(),
+            view.plans,
+            view.plan_points.len(),
+            view.needle_poses,
+            view.xray_sizes.len(),
+            if sizes.is_empty() {
+                "none".to_owned()
+            } else {
+                sizes.join(", ")
+            }
+        ))
+    }
+
+    fn plan(&mut self, now: Nanos, lines: &[foramen_geometry::Line<foramen_geometry::Ct>]) -> Result<(), LinkError> {
+        self.display.plan(now, lines)
+    }
+
+    fn needle(
+        &mut self,
+        now: Nanos,
+        ct_from_tip: &foramen_geometry::Pose<foramen_geometry::Ct, foramen_geometry::NeedleTip>,
+    ) -> Result<(), LinkError> {
+        self.display.needle(now, ct_from_tip)
+    }
+
+    fn xray(
+        &mut self,
+        now: Nanos,
+        image: &foramen_imaging::image::Image,
+        geometry: &foramen_imaging::camera::CarmGeometry,
+        ct_from_carm: &foramen_geometry::Pose<foramen_geometry::Ct, foramen_geometry::Carm>,
+    ) -> Result<(), LinkError> {
+        self.display.xray(now, image, geometry, ct_from_carm)
+    }
+}

@@ -24,8 +24,9 @@ pub mod pipeline;
 pub mod world;
 
 pub use world::{
-    CarmLink, DeviceSet, DeviceSetError, ErrorBudget, ExpectedEnd, Fault, FaultRecord, FaultScenario, FaultState,
-    Faulty, Input, LinkError, MOUNT_RAD, MOUNT_SD_RAD, NeedleDeflection, ObjectError, Observations, OperatingRoom,
-    OrSettings, RegistrationReport, RegistrationSource, RelativeOffset, RobotLink, RunOutcome, SCALE_SD, Scenario,
-    ScenarioConfig, SimDevices, StepSink, TargetOutcome, TrackerLink, TrueChain, true_chain,
+    CarmLink, DeviceSet, DeviceSetError, DisplayCounts, DisplayLink, ErrorBudget, ExpectedEnd, Fault, FaultRecord,
+    FaultScenario, FaultState, Faulty, Input, LinkError, MOUNT_RAD, MOUNT_SD_RAD, NEEDLE_PERIOD_NS, NeedleDeflection,
+    ObjectError, Observations, OperatingRoom, OrSettings, RegistrationReport, RegistrationSource, RelativeOffset,
+    RobotLink, RunOutcome, SCALE_SD, Scenario, ScenarioConfig, SimDevices, SlicerDisplay, StepSink, TargetOutcome,
+    TrackerLink, TrueChain, true_chain,
 };

@@ -19,6 +19,9 @@ use rand_distr::{Distribution, Normal};
 
 mod breathing;
 mod devices;
+mod display;
+
+use foramen_geometry::Carm as CarmFrame;
 mod faults;
 mod link;
 mod needle;
@@ -26,6 +29,7 @@ mod or;
 
 pub use breathing::Breathing;
 pub use devices::SimDevices;
+pub use display::{DisplayCounts, DisplayLink, NEEDLE_PERIOD_NS, SlicerDisplay};
 pub use faults::{FaultRecord, FaultState, Faulty};
 pub use link::{CarmLink, DeviceSet, DeviceSetError, LinkError, RobotLink, TrackerLink};
 pub use needle::{MOUNT_RAD, MOUNT_SD_RAD, NeedleDeflection, SCALE_SD};
@@ -587,6 +591,14 @@ pub struct Scenario {
     /// The C-arm over the wire (an emulated C-arm pushing to our image receiver), if set: the
     /// simulated C-arm's images then reach the loop, and the registration, through it.
     pub carm_link: Option<Box<dyn CarmLink>>,
+    /// The navigation display (3D Slicer over OpenIGTLink), if set: sent the plan, the needle
+    /// and the registered X-rays ([`DisplayLink`]); output only, never read back.
+    pub display_link: Option<Box<dyn DisplayLink>>,
+    /// What the display refused (time, message): kept apart from the device errors, never
+    /// given to the controller.
+    pub display_errors: Vec<(u64, String)>,
+    display_next_ns: u64,
+    displayed_request: Option<u32>,
 }
 
 /// Observer of every controller step: the procedure recorder implements it. `input` is called
@@ -780,6 +792,10 @@ impl Scenario {
             robot_link: None,
             tracker_link: None,
             carm_link: None,
+            display_link: None,
+            display_errors: Vec::new(),
+            display_next_ns: 0,
+            displayed_request: None,
         };
         s.aim_around_the_bend();
         s
@@ -797,6 +813,92 @@ impl Scenario {
             } else {
                 [0.0; 3]
             };
+        }
+    }
+
+    /// Hands `f` the display, if there is one, and keeps its error apart.
+    fn display(&mut self, now: u64, f: impl FnOnce(&mut dyn DisplayLink) -> Result<(), LinkError>) {
+        if let Some(d) = self.display_link.as_deref_mut()
+            && let Err(e) = f(d)
+        {
+            self.display_errors.push((now, e.to_string()));
+        }
+    }
+
+    /// The needle as the controller measures it (the tracker sample `s` through its
+    /// calibration and the predicted bend), in the CT through the registered pose of the
+    /// vertebra of the target being worked on, at most every [`NEEDLE_PERIOD_NS`].
+    fn display_needle(&mut self, now: u64, s: &TrackerSample) {
+        if self.display_link.is_none() || now < self.display_next_ns {
+            return;
+        }
+        let Some((target, _)) = self.controller.active_geometry() else {
+            return;
+        };
+        let Some(t) = self.plan.targets.get(usize::from(target)) else {
+            return;
+        };
+        let offset = t.tip_offset_mm;
+        let Some(sf_from_ct) = self.controller.permit().and_then(|p| p.sf_from_ct(t.vertebra)) else {
+            return;
+        };
+        let (Some(m), Some(p)) = (s.device_marker, s.patient_marker) else {
+            return;
+        };
+        let (Ok(m), Ok(p), Ok(marker_from_tip)) = (
+            m.validate(),
+            p.validate(),
+            self.controller.config().calibration.marker_from_tip.validate(),
+        ) else {
+            return;
+        };
+        let bend: Pose<NeedleTip, NeedleTip> = Pose::from_parts(
+            Vector3::new(offset[0], offset[1], offset[2]),
+            UnitQuaternion::identity(),
+        );
+        let ct_from_tip = sf_from_ct.inverse() * p.inverse() * m * marker_from_tip * bend;
+        // The next slot on the 20 Hz grid (a tracker frame every 16.7 ms then lands in each).
+        self.display_next_ns = (now / NEEDLE_PERIOD_NS + 1).saturating_mul(NEEDLE_PERIOD_NS);
+        self.display(now, |d| d.needle(now, &ct_from_tip));
+    }
+
+    /// After the registration answering `request` was fed: if the controller verified it
+    /// (and it is the pipeline's), each view's spine image, placed by the registration.
+    fn display_registration(&mut self, now: u64, request: u32) {
+        if self.display_link.is_none()
+            || self.displayed_request == Some(request)
+            || self.controller.permit().map(|p| p.request_id()) != Some(request)
+        {
+            return;
+        }
+        self.displayed_request = Some(request);
+        let Some(or) = self.dev.or.as_ref() else {
+            return;
+        };
+        let Some(out) = or.output.as_ref().filter(|o| o.result.request_id == request) else {
+            return;
+        };
+        let geometry = or.settings().carm.detector();
+        let ct_from_c0 = out.rigid_spine.inverse();
+        let shots: Vec<(foramen_imaging::image::Image, Pose<Ct, CarmFrame>)> = or
+            .observations
+            .spine
+            .iter()
+            .enumerate()
+            .filter_map(|(k, img)| {
+                let img = img.as_ref()?;
+                let c0_from_ck = match k {
+                    0 => Pose::<CarmFrame, CarmFrame>::identity(),
+                    _ => {
+                        let v = out.views.get(k)?.inverse();
+                        Pose::from_parts(v.translation(), v.rotation())
+                    }
+                };
+                Some((img.clone(), ct_from_c0 * c0_from_ck))
+            })
+            .collect();
+        for (img, ct_from_carm) in &shots {
+            self.display(now, |d| d.xray(now, img, &geometry, ct_from_carm));
         }
     }
 
@@ -1063,7 +1165,11 @@ impl Scenario {
         }
         for (_, p) in due {
             match p {
-                Pending::Registration(r) => self.feed(now, Input::Event(Event::Registration(*r))),
+                Pending::Registration(r) => {
+                    let request = r.request_id;
+                    self.feed(now, Input::Event(Event::Registration(*r)));
+                    self.display_registration(now, request);
+                }
                 Pending::Operator(o) => self.feed(now, Input::Event(Event::Operator(o))),
             }
         }
@@ -1128,6 +1234,8 @@ impl Scenario {
         let mut now;
         let plan = self.plan.clone();
         self.feed(0, Input::Event(Event::LoadPlan(plan)));
+        let lines: Vec<Line<Ct>> = self.plan.targets.iter().map(|t| t.line).collect();
+        self.display(0, |d| d.plan(0, &lines));
         let mut outcome_targets = Vec::new();
         let mut max_lateral = 0.0f64;
         let mut max_tissue_speed = 0.0f64;
@@ -1283,7 +1391,9 @@ impl Scenario {
                         if s.device_marker.is_some() {
                             self.last_visible_ns = s.time_ns;
                         }
+                        let shown = s.clone();
                         self.feed(now, Input::Event(Event::Tracker(s)));
+                        self.display_needle(now, &shown);
                     }
                     Ok(None) => {}
                     Err(e) => self.device_error(now, "tracker", Err(e)),
