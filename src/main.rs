@@ -1020,6 +1020,9 @@ fn print_report(o: &RunOutcome, wall_s: f64) {
             );
         }
     }
+    if let Some((target, check, value, threshold)) = o.plan_rejected {
+        outln!("plan rejected (H9): target {target}, check {check:?}, value {value:.4}, threshold {threshold:.4}");
+    }
     let limits = o
         .guard_events
         .iter()

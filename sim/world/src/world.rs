@@ -546,6 +546,9 @@ pub struct RunOutcome {
     /// Whether the host gave the controller the bends it predicted
     /// ([`ScenarioConfig::compensate_deflection`]).
     pub deflection_compensated: bool,
+    /// The controller's refusal of the plan (H9), if it refused it: the target, the check,
+    /// the value and the limit.
+    pub plan_rejected: Option<(u8, foramen_controller::output::PlanCheck, f64, f64)>,
 }
 
 /// A host-side input the loop will feed (the registration worker's answer, the operator's
@@ -1502,6 +1505,16 @@ impl Scenario {
             breathing: self.dev.breathing,
             deflection: self.deflection(),
             deflection_compensated: self.cfg.compensate_deflection,
+            plan_rejected: self.traces.iter().find_map(|t| match t {
+                Trace::PlanRejected {
+                    target,
+                    check,
+                    value,
+                    threshold,
+                    ..
+                } => Some((*target, *check, *value, *threshold)),
+                _ => None,
+            }),
         }
     }
 

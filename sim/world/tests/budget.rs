@@ -232,4 +232,9 @@ fn a_predicted_bend_beyond_the_guard_is_refused_with_the_plan() {
         .expect("the plan is rejected");
     assert_eq!(rejected.0, PlanCheck::TipOffset);
     assert!(rejected.1 > 3.0 && rejected.2 == 3.0, "{rejected:?}");
+    assert_eq!(
+        o.plan_rejected,
+        Some((0, PlanCheck::TipOffset, rejected.1, rejected.2)),
+        "the outcome says so"
+    );
 }
