@@ -208,10 +208,15 @@ struct SimulateArgs {
     tracker_noise_mm: f64,
     /// The patient's breathing: peak anterior–posterior displacement of the anatomy against
     /// the patient reference marker (mm; half of it cranio-caudal, period about 4 s, phase from
-    /// the seed; 0, the default: a still patient, as the paper assumes; docs/simulation.md has
-    /// what 0.5 mm does to the registration, whose views then see the spine at different phases).
+    /// the seed; 0, the default: a still patient, as the paper assumes). The C-arm's exposures
+    /// are respiratory-gated: each taken as the anatomy passes its mean position, so every view
+    /// sees the spine in the same place.
     #[arg(long, default_value_t = 0.0)]
     breathing_mm: f64,
+    /// Take the exposures at whatever phase the breathing patient is in, instead of gated
+    /// (docs/simulation.md has what that does to the registration; no effect on a still patient).
+    #[arg(long)]
+    no_respiratory_gating: bool,
     /// The needle type's deflection in tissue: how far its tip leaves the straight line at
     /// 60 mm inserted (mm; quadratic in depth, towards the bevel as the injector mounts it;
     /// each needle bends ±30 % of it and its bevel sits ±10° off the mount, drawn per target
@@ -588,6 +593,7 @@ fn scenario_config(args: &SimulateArgs, seed: u64) -> ScenarioConfig {
         dh_error_mm: args.dh_error_mm,
         dh_error_rad: args.dh_error_rad,
         breathing_mm: args.breathing_mm,
+        respiratory_gating: !args.no_respiratory_gating,
         deflection_mm: args.deflection_mm,
         compensate_deflection: !args.no_deflection_compensation,
         pace: args.pace,

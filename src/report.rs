@@ -363,10 +363,15 @@ fn sections(r: &RunReport<'_>, pictures: &[(String, String)], overlays: &[(Strin
     let b = &o.breathing;
     s.text.push(if b.moves() {
         format!(
-            "Patient: breathing, the anatomy moving against the reference marker by up to {:.2} mm anterior–posterior and {:.2} mm cranio-caudal, period {:.2} s, not gated.",
+            "Patient: breathing, the anatomy moving against the reference marker by up to {:.2} mm anterior–posterior and {:.2} mm cranio-caudal, period {:.2} s; {}.",
             b.amplitude_ct_mm[1],
             b.amplitude_ct_mm[2],
-            b.period_ns * 1e-9
+            b.period_ns * 1e-9,
+            if o.respiratory_gated {
+                "the exposures respiratory-gated, each taken as the anatomy passed its mean position"
+            } else {
+                "the exposures not gated, taken at whatever phase the patient was in"
+            }
         )
     } else {
         "Patient: still (no breathing motion).".into()

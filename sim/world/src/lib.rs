@@ -25,8 +25,8 @@ pub mod world;
 
 pub use world::{
     CarmLink, DeviceSet, DeviceSetError, DisplayCounts, DisplayLink, ErrorBudget, ExpectedEnd, Fault, FaultRecord,
-    FaultScenario, FaultState, Faulty, Input, LinkError, MOUNT_RAD, MOUNT_SD_RAD, NEEDLE_PERIOD_NS, NeedleDeflection,
-    ObjectError, Observations, OperatingRoom, OrSettings, RegistrationReport, RegistrationSource, RelativeOffset,
-    RobotLink, RunOutcome, SCALE_SD, Scenario, ScenarioConfig, SimDevices, SlicerDisplay, StepSink, TargetOutcome,
-    TrackerLink, TrueChain, true_chain,
+    FaultScenario, FaultState, Faulty, GATE_JITTER_NS, Input, LinkError, MOUNT_RAD, MOUNT_SD_RAD, NEEDLE_PERIOD_NS,
+    NeedleDeflection, ObjectError, Observations, OperatingRoom, OrSettings, RegistrationReport, RegistrationSource,
+    RelativeOffset, RespiratoryGate, RobotLink, RunOutcome, SCALE_SD, Scenario, ScenarioConfig, SimDevices,
+    SlicerDisplay, StepSink, TargetOutcome, TrackerLink, TrueChain, true_chain,
 };

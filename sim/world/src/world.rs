@@ -27,7 +27,7 @@ mod link;
 mod needle;
 mod or;
 
-pub use breathing::Breathing;
+pub use breathing::{Breathing, GATE_JITTER_NS, RespiratoryGate};
 pub use devices::SimDevices;
 pub use display::{DisplayCounts, DisplayLink, NEEDLE_PERIOD_NS, SlicerDisplay};
 pub use faults::{FaultRecord, FaultState, Faulty};
@@ -398,6 +398,10 @@ pub struct ScenarioConfig {
     /// the patient reference marker (mm; half of it cranio-caudal; [`Breathing`]). 0, the
     /// default (and `foramen simulate`'s): a still patient, as the paper assumes.
     pub breathing_mm: f64,
+    /// Whether the C-arm's exposures are respiratory-gated ([`RespiratoryGate`]: each taken as
+    /// the anatomy passes its mean position; true, the default) or taken at whatever phase the
+    /// patient is in. Nothing changes for a still patient.
+    pub respiratory_gating: bool,
     /// The needle type's lateral tip deflection at 60 mm inserted (mm; [`NeedleDeflection`]).
     /// 0, the default (and `foramen simulate`'s): a straight needle.
     pub deflection_mm: f64,
@@ -425,6 +429,7 @@ impl Default for ScenarioConfig {
             calibration: None,
             reacquisitions: 1,
             breathing_mm: 0.0,
+            respiratory_gating: true,
             deflection_mm: 0.0,
             compensate_deflection: true,
         }
@@ -541,6 +546,8 @@ pub struct RunOutcome {
     pub operator: Vec<(u64, Operator)>,
     /// The patient's breathing in this run (truth).
     pub breathing: Breathing,
+    /// Whether the exposures were respiratory-gated ([`ScenarioConfig::respiratory_gating`]).
+    pub respiratory_gated: bool,
     /// The needles' deflection in this run (truth).
     pub deflection: NeedleDeflection,
     /// Whether the host gave the controller the bends it predicted
@@ -773,6 +780,7 @@ impl Scenario {
             rb_from_sf,
             sf_from_ct,
             breathing: Breathing::draw(cfg.breathing_mm, cfg.seed),
+            gate: cfg.respiratory_gating.then(|| RespiratoryGate::new(cfg.seed)),
             tracker_noise_mm: cfg.tracker_noise_mm,
             tracker_rot_noise_rad: cfg.tracker_rot_noise_rad,
             tracker_rate_hz: cfg.tracker_rate_hz,
@@ -1503,6 +1511,7 @@ impl Scenario {
             faults: self.faults.records.clone(),
             operator: operator_log,
             breathing: self.dev.breathing,
+            respiratory_gated: self.dev.gate.is_some(),
             deflection: self.deflection(),
             deflection_compensated: self.cfg.compensate_deflection,
             plan_rejected: self.traces.iter().find_map(|t| match t {

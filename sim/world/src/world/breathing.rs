@@ -11,13 +11,19 @@
 //! a zero-mean sinusoid of peak amplitude `a` (mm, [`crate::ScenarioConfig::breathing_mm`]) with
 //! a period `T` of 4 s × U(0.85, 1.15) (13–18 breaths a minute) and a phase φ drawn from the
 //! run's seed on a stream of its own (a run with `a = 0` draws exactly as before breathing
-//! existed). No gating: images are taken, and the needle driven, at whatever phase the patient
-//! is in. The registration is scored against the mean position (`d = 0`), which is what the
-//! images average over; the tip error is measured against the anatomy where it is when the
-//! insertion completes, and the error budget's motion part is that difference.
+//! existed). The needle is driven at whatever phase the patient is in. The images are taken
+//! either at whatever phase the patient is in (free breathing) or respiratory-gated
+//! ([`RespiratoryGate`]): each exposure triggered as the anatomy passes its mean position on
+//! the way out (`sin(·) = 0`, falling), so every view sees the spine in the same place.
+//! The registration is scored against the mean position (`d = 0`), which is what gated images
+//! hold and what free-breathing images average over; the tip error is measured against the
+//! anatomy where it is when the insertion completes, and the error budget's motion part is that
+//! difference.
 //!
 //! The simplification: a rigid translation of the whole spine (real breathing also bends it
 //! slightly, and moves the upper lumbar levels more than the lower ones).
+
+use core::f64::consts::TAU;
 
 use foramen_geometry::{Ct, Pose};
 use nalgebra::{UnitQuaternion, Vector3};
@@ -85,9 +91,124 @@ impl Breathing {
     }
 }
 
+/// Mixed into the run's seed for the gate's trigger jitter (a stream of its own, so a gated
+/// run draws everything else exactly as a free-breathing one).
+const GATE_STREAM: u64 = 0x6A7E_D0C5_E11A_B0A7;
+/// The gate's trigger jitter, uniform within ± this (ns): the respiratory sensor's sampling
+/// and the generator's trigger latency, left after the mean latency is compensated.
+pub const GATE_JITTER_NS: u64 = 40_000_000;
+
+/// A respiratory-gated C-arm trigger (the exposures of
+/// [`crate::ScenarioConfig::respiratory_gating`]).
+///
+/// A respiratory sensor (a belt, or the tracker on a marker on the patient's flank) gives the
+/// generator the breathing phase; the gate holds each requested exposure until the anatomy next
+/// passes its mean position on the way out (the falling zero of [`Breathing::offset_ct`]) and
+/// fires there, up to [`GATE_JITTER_NS`] early or late. The wait is at most one breath
+/// (4.6 s), within the controller's image timeout. Gating at the mean rather than at
+/// end-expiration puts the registered anatomy where, on average, it is while the needle goes
+/// in: in this sinusoidal model the time-averaged position.
+///
+/// The model's idealisation: its breathing is an exact sinusoid, so the only error the gate
+/// leaves is its jitter (at 0.5 mm and 4 s, ≤ 0.04 mm from the mean). Real breath-to-breath variation and
+/// baseline drift would add to it.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub struct RespiratoryGate {
+    seed: u64,
+}
+
+impl RespiratoryGate {
+    /// The gate of the run seeded `seed` (its jitter drawn from a stream of its own).
+    #[must_use]
+    pub fn new(seed: u64) -> Self {
+        Self {
+            seed: seed ^ GATE_STREAM,
+        }
+    }
+
+    /// When the exposure requested at `now` is taken: `now` itself for a still patient, else
+    /// the first gate time at least [`GATE_JITTER_NS`] after `now`, moved by the `exposure`-th
+    /// jitter (so never before `now`).
+    #[must_use]
+    pub fn exposure_time(&self, breathing: &Breathing, now: u64, exposure: u32) -> u64 {
+        if !breathing.moves() {
+            return now;
+        }
+        let earliest = now.saturating_add(GATE_JITTER_NS);
+        let cycles = earliest as f64 / breathing.period_ns + breathing.phase_rad / TAU;
+        // The argument 2πt/T + φ is π (mod 2π) at a falling zero: the first such t ≥ earliest.
+        let k = libm::ceil(cycles - 0.5);
+        let gate = ((k + 0.5 - breathing.phase_rad / TAU) * breathing.period_ns).max(earliest as f64);
+        let mut rng = StdRng::seed_from_u64(self.seed.wrapping_add(u64::from(exposure)));
+        let jitter = rng.random_range(-(GATE_JITTER_NS as f64)..=GATE_JITTER_NS as f64);
+        libm::round(gate + jitter).max(now as f64) as u64
+    }
+}
+
 #[cfg(test)]
 mod tests {
+    use core::f64::consts::PI;
+
     use super::*;
+
+    #[test]
+    fn the_gate_fires_at_the_mean_position_on_the_way_out_within_one_breath() {
+        let gate = RespiratoryGate::new(3);
+        let still = Breathing::draw(0.0, 3);
+        assert_eq!(
+            gate.exposure_time(&still, 5_000_000_000, 0),
+            5_000_000_000,
+            "a still patient is not waited for"
+        );
+        for seed in 1..40u64 {
+            let b = Breathing::draw(0.5, seed);
+            let gate = RespiratoryGate::new(seed);
+            let rate = TAU / b.period_ns; // rad per ns
+            for (i, now) in [0u64, 1, 1_234_567_890, 17_000_000_000, 61_500_000_000]
+                .into_iter()
+                .enumerate()
+            {
+                let t = gate.exposure_time(&b, now, i as u32);
+                assert!(t >= now, "never before the request");
+                assert!(
+                    t - now <= b.period_ns as u64 + 2 * GATE_JITTER_NS,
+                    "within one breath: waited {} ns of a {} ns breath",
+                    t - now,
+                    b.period_ns
+                );
+                assert_eq!(t, gate.exposure_time(&b, now, i as u32), "seeded");
+                // Within the jitter of a falling zero: the phase is π ± rate·jitter.
+                let arg = libm::fmod(rate * t as f64 + b.phase_rad, TAU);
+                let off = (arg - PI).abs();
+                assert!(
+                    off <= rate * GATE_JITTER_NS as f64 + 1e-9,
+                    "seed {seed}: phase {arg} off π by {off}"
+                );
+                // So the anatomy is within the jitter's travel of its mean position.
+                let d = b.offset_ct(t).norm();
+                assert!(
+                    d <= 0.56 * rate * GATE_JITTER_NS as f64 + 1e-9,
+                    "seed {seed}: {d} mm from the mean"
+                );
+            }
+        }
+        // The jitter differs per exposure and spans both sides of the gate.
+        let b = Breathing::draw(0.5, 9);
+        let gate = RespiratoryGate::new(9);
+        let rate = TAU / b.period_ns;
+        let signs: Vec<f64> = (0..64u32)
+            .map(|i| {
+                libm::fmod(
+                    rate * gate.exposure_time(&b, 20_000_000_000, i) as f64 + b.phase_rad,
+                    TAU,
+                ) - PI
+            })
+            .collect();
+        assert!(
+            signs.iter().any(|s| *s > 0.0) && signs.iter().any(|s| *s < 0.0),
+            "{signs:?}"
+        );
+    }
 
     #[test]
     fn a_still_patient_never_moves_and_a_breathing_one_stays_within_its_amplitude() {

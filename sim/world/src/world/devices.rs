@@ -15,7 +15,7 @@ use rand::rngs::StdRng;
 use rand_distr::{Distribution, Normal};
 
 use super::OperatingRoom;
-use super::breathing::Breathing;
+use super::breathing::{Breathing, RespiratoryGate};
 
 const MS: u64 = 1_000_000;
 
@@ -49,6 +49,8 @@ pub struct SimDevices {
     pub(crate) sf_from_ct: Pose<PatientRef, Ct>,
     /// The patient's breathing (the anatomy against `SF`).
     pub(crate) breathing: Breathing,
+    /// The C-arm's respiratory gate (`None`: exposures at whatever phase the patient is in).
+    pub(crate) gate: Option<RespiratoryGate>,
     tracker_noise_mm: f64,
     tracker_rot_noise_rad: f64,
     tracker_period: u64,
@@ -85,6 +87,7 @@ pub(crate) struct DeviceSetup {
     pub rb_from_sf: Pose<RobotBase, PatientRef>,
     pub sf_from_ct: Pose<PatientRef, Ct>,
     pub breathing: Breathing,
+    pub gate: Option<RespiratoryGate>,
     pub tracker_noise_mm: f64,
     pub tracker_rot_noise_rad: f64,
     pub tracker_rate_hz: f64,
@@ -109,6 +112,7 @@ impl SimDevices {
             rb_from_sf: s.rb_from_sf,
             sf_from_ct: s.sf_from_ct,
             breathing: s.breathing,
+            gate: s.gate,
             tracker_noise_mm: s.tracker_noise_mm,
             tracker_rot_noise_rad: s.tracker_rot_noise_rad,
             tracker_period: (1e9 / s.tracker_rate_hz) as u64,
@@ -368,8 +372,12 @@ impl Carm for SimDevices {
             view: request.view,
             kind: request.kind,
         };
+        // A gated C-arm holds the exposure for the breathing phase it is gated to.
+        let exposed = self
+            .gate
+            .map_or(now, |g| g.exposure_time(&self.breathing, now, self.image_id));
         let (pixels, geometry) = if self.render {
-            match self.or_acquire(now, self.image_id, request.kind) {
+            match self.or_acquire(exposed, self.image_id, request.kind) {
                 Some((img, g)) => (Some(img), Some(g)),
                 None => (None, None),
             }
@@ -377,7 +385,7 @@ impl Carm for SimDevices {
             (None, None)
         };
         self.images.push((
-            now + IMAGE_LATENCY_NS,
+            exposed + IMAGE_LATENCY_NS,
             XrayImage {
                 arrived,
                 pixels,
@@ -478,6 +486,43 @@ mod tests {
         assert_eq!((img.arrived.request_id, img.arrived.kind), (7, ImageKind::Spine));
         assert!(img.pixels.is_none(), "no pixels without the pipeline's OR");
         assert!(d.poll_image(IMAGE_LATENCY_NS).expect("sim").is_none());
+    }
+
+    #[test]
+    fn a_gated_carm_exposes_at_the_breathing_mean_and_a_free_one_at_once() {
+        for gated in [true, false] {
+            let mut s = Scenario::new(ScenarioConfig {
+                breathing_mm: 0.5,
+                respiratory_gating: gated,
+                ..ScenarioConfig::default()
+            });
+            let d = &mut s.dev;
+            let b = d.breathing;
+            let mut offsets = Vec::new();
+            for (id, now) in [(1u32, 1_000_000_000u64), (2, 2_700_000_000), (3, 9_100_000_000)] {
+                let req = ImageRequest {
+                    request_id: id,
+                    view: 0,
+                    kind: ImageKind::Spine,
+                };
+                d.request_image(now, &req).expect("sim");
+                let due = Carm::next_due(d).expect("pending");
+                let exposed = due - IMAGE_LATENCY_NS;
+                let img = d.poll_image(due).expect("sim").expect("due");
+                assert_eq!(img.arrived.request_id, id);
+                if gated {
+                    assert!(exposed >= now && exposed - now <= 4_700_000_000, "within a breath");
+                } else {
+                    assert_eq!(exposed, now, "a free C-arm exposes at once");
+                }
+                offsets.push(b.offset_ct(exposed).norm());
+            }
+            if gated {
+                assert!(offsets.iter().all(|o| *o < 0.04), "at the mean: {offsets:?}");
+            } else {
+                assert!(offsets.iter().any(|o| *o > 0.1), "at whatever phase: {offsets:?}");
+            }
+        }
     }
 
     #[test]
