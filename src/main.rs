@@ -208,10 +208,10 @@ struct SimulateArgs {
     tracker_noise_mm: f64,
     /// The patient's breathing: peak anterior–posterior displacement of the anatomy against
     /// the patient reference marker (mm; half of it cranio-caudal, period about 4 s, phase from
-    /// the seed; 0, the default: a still patient, as the paper assumes). The C-arm's exposures
-    /// are respiratory-gated: each taken as the anatomy passes its mean position, so every view
-    /// sees the spine in the same place.
-    #[arg(long, default_value_t = 0.0)]
+    /// the seed; 0: a still patient, as the paper assumes). The C-arm's exposures are
+    /// respiratory-gated: each taken as the anatomy passes its mean position, so every view sees
+    /// the spine in the same place.
+    #[arg(long, default_value_t = 0.5)]
     breathing_mm: f64,
     /// Take the exposures at whatever phase the breathing patient is in, instead of gated
     /// (docs/simulation.md has what that does to the registration; no effect on a still patient).
@@ -220,9 +220,9 @@ struct SimulateArgs {
     /// The needle type's deflection in tissue: how far its tip leaves the straight line at
     /// 60 mm inserted (mm; quadratic in depth, towards the bevel as the injector mounts it;
     /// each needle bends ±30 % of it and its bevel sits ±10° off the mount, drawn per target
-    /// from the seed; 0, the default: a straight needle). The host predicts the type's bend at
-    /// each target's depth and the controller aims around it.
-    #[arg(long, default_value_t = 0.0)]
+    /// from the seed; 0: a straight needle). The host predicts the type's bend at each target's
+    /// depth and the controller aims around it.
+    #[arg(long, default_value_t = 0.5)]
     deflection_mm: f64,
     /// Aim the straight shaft at each target instead of around the predicted bend (shows what
     /// the compensation is worth; no effect on a straight needle).
@@ -1001,6 +1001,36 @@ fn print_report(o: &RunOutcome, wall_s: f64) {
         "max true tip speed past the skin: {:.2} mm/s (limit 2.0)",
         o.max_tissue_speed_mm_s
     );
+    let b = &o.breathing;
+    let patient = if b.moves() {
+        format!(
+            "breathing {:.2} mm AP / {:.2} mm CC, period {:.2} s, exposures {}",
+            b.amplitude_ct_mm[1],
+            b.amplitude_ct_mm[2],
+            b.period_ns * 1e-9,
+            if o.respiratory_gated {
+                "gated at its mean position"
+            } else {
+                "not gated"
+            }
+        )
+    } else {
+        "a still patient".to_owned()
+    };
+    let needle = if o.deflection.bends() {
+        format!(
+            "needles bending {:.2} mm at 60 mm, {}",
+            o.deflection.at_60mm,
+            if o.deflection_compensated {
+                "compensated"
+            } else {
+                "not compensated"
+            }
+        )
+    } else {
+        "straight needles".to_owned()
+    };
+    outln!("world: {patient}; {needle}");
     let stops: Vec<_> = o
         .guard_events
         .iter()

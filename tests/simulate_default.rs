@@ -32,6 +32,10 @@ fn the_default_procedure_completes_within_the_targets_and_replays_bit_exactly() 
     for must in [
         "final phase: Done",
         "guards: none fired",
+        // The default world: the patient breathes (gated exposures), the needles bend
+        // (compensated).
+        "world: breathing 0.50 mm AP / 0.25 mm CC, period ",
+        "exposures gated at its mean position; needles bending 0.50 mm at 60 mm, compensated",
         "registration (request",
         "replay: BIT-EXACT",
         "6 of 6 tips inside their safety zones",

@@ -396,14 +396,15 @@ pub struct ScenarioConfig {
     pub reacquisitions: u8,
     /// The patient's breathing: peak anterior–posterior displacement of the anatomy against
     /// the patient reference marker (mm; half of it cranio-caudal; [`Breathing`]). 0, the
-    /// default (and `foramen simulate`'s): a still patient, as the paper assumes.
+    /// default: a still patient, as the paper assumes (the library's tests keep that idealised
+    /// world; `foramen simulate` defaults to 0.5 mm, gated).
     pub breathing_mm: f64,
     /// Whether the C-arm's exposures are respiratory-gated ([`RespiratoryGate`]: each taken as
     /// the anatomy passes its mean position; true, the default) or taken at whatever phase the
     /// patient is in. Nothing changes for a still patient.
     pub respiratory_gating: bool,
     /// The needle type's lateral tip deflection at 60 mm inserted (mm; [`NeedleDeflection`]).
-    /// 0, the default (and `foramen simulate`'s): a straight needle.
+    /// 0, the default: a straight needle (`foramen simulate` defaults to 0.5 mm, compensated).
     pub deflection_mm: f64,
     /// Whether the host gives each planned target the bend it predicts
     /// ([`NeedleDeflection::predicted_offset`]) for the controller to aim around (true, the
